@@ -1,0 +1,250 @@
+"""The ``cordex`` command. Thin: parses arguments, calls a stage, prints a summary.
+
+Every command prints a human summary, or with ``--json`` one JSON document on stdout. Bad input
+exits with status 2 and a one-line ``error:`` message naming the input.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import click
+
+from . import __version__
+from .errors import CordexError
+
+
+def _emit(as_json: bool, data: dict, human: str):
+    if as_json:
+        click.echo(json.dumps(data, indent=1, default=_json_default))
+    else:
+        click.echo(human)
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.integer, np.floating)):
+        return o.item()
+    raise TypeError(type(o))
+
+
+class _Group(click.Group):
+    """Turns CordexError into a clean message and exit status 2."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except CordexError as e:
+            click.echo(f"error: {e}", err=True)
+            ctx.exit(2)
+
+
+json_option = click.option("--json", "as_json", is_flag=True, help="Print a machine-readable JSON summary.")
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="cordex")
+def main():
+    """cordex-warp: functional dexterous grasps from one demonstration (CorDex on Warp/Newton).
+
+    \b
+    Stages so far:
+      objects   generate the nine categories, import your own meshes (USD assets)
+      hands     built-in Shadow / Inspire hands, any MJCF/URDF hand, export
+      run       the main job on a built-in default
+    """
+
+
+# ----------------------------------------------------------------------------------- run
+@main.command("run")
+@click.option("--out", default="cordex_out", show_default=True, help="Output folder.")
+@click.option("--count", default=2, show_default=True, help="Objects per category.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--category", "categories", multiple=True, help="Restrict to these categories (repeatable).")
+@click.option("--hand", "hands", multiple=True, help="Hands to load (default: all built-in).")
+@click.option("--device", default=None, help="Warp device for the batched kernels (default: cuda:0 if present, else cpu).")
+@click.option("--newton/--no-newton", default=True, show_default=True, help="Load every written USD file in Newton as a check.")
+@json_option
+def run_cmd(out, count, seed, categories, hands, device, newton, as_json):
+    """Main job: generate objects of every category, load the hands, write USD, summarise.
+
+    Resumable: objects already written for the same seed are kept.
+    """
+    from .pipeline import run_default
+
+    t0 = time.time()
+    log = (lambda s: None) if as_json else click.echo
+    summary = run_default(out, count=count, seed=seed, categories=list(categories) or None,
+                          hands=list(hands) or None, device=device, check_newton=newton, log=log)
+    summary["seconds"] = round(time.time() - t0, 2)
+    lines = [f"wrote {summary['objects']['written']} objects, kept {summary['objects']['kept']} "
+             f"({len(summary['categories'])} categories) and {len(summary['hands'])} hands to {out}"]
+    for h in summary["hands"]:
+        lines.append(f"  hand {h['name']:8s} dof {h['dof']:2d}  joints {h['num_joints']:2d}  "
+                     f"palm->middle tip {h['palm_to_middle_tip_m']:.3f} m  usd {h['usd']}")
+    for c, recs in summary["categories"].items():
+        lines.append(f"  {c:13s} {len(recs)} objects  regions {', '.join(recs[0]['regions']) if recs else '-'}")
+    if newton:
+        lines.append(f"  Newton loaded {summary['newton']['loaded']} USD files ({summary['newton']['bodies']} bodies, {summary['newton']['shapes']} shapes)")
+    lines.append(f"done in {summary['seconds']} s")
+    _emit(as_json, summary, "\n".join(lines))
+
+
+# ----------------------------------------------------------------------------------- hands
+@main.group("hands")
+def hands_grp():
+    """Hand models: list, show, export."""
+
+
+@hands_grp.command("list")
+@json_option
+def hands_list(as_json):
+    """List the built-in hands."""
+    from .hands import list_hands, load_hand
+
+    rows = [{"name": n, "dof": load_hand(n).dof, "description": load_hand(n).description} for n in list_hands()]
+    _emit(as_json, {"hands": rows}, "\n".join(f"{r['name']:8s} {r['dof']:2d} DoF  {r['description']}" for r in rows))
+
+
+_hand_arg = click.argument("name")
+_ann_opt = click.option("--annotations", default=None, help="Annotation file for an MJCF/URDF hand.")
+
+
+@hands_grp.command("show")
+@_hand_arg
+@_ann_opt
+@json_option
+def hands_show(name, annotations, as_json):
+    """Show a hand: DoF, joints with limits and couplings, fingertips, point counts.
+
+    NAME is a built-in hand, a hand USD file, or an MJCF/URDF file (with --annotations).
+    """
+    from .hands import load_hand
+
+    h = load_hand(name, annotations)
+    s = h.summary()
+    lines = [f"{s['name']}: {s['description']}", f"  actuated DoF {s['dof']}, joints {s['num_joints']}, links {s['num_links']}",
+             "  joints:"]
+    for j in s["joints"]:
+        mim = f"  = {j['mimic']['multiplier']:.4g} * {j['mimic']['joint']} + {j['mimic']['offset']:.4g}" if j["mimic"] else ""
+        lines.append(f"    {j['name']:22s} [{j['lower']:+.3f}, {j['upper']:+.3f}] {'actuated' if j['actuated'] else 'mimic   '}{mim}")
+    lines.append("  fingertips: " + ", ".join(f"{f} ({t['link']})" for f, t in s["fingertips"].items()))
+    p = s["points"]
+    lines.append(f"  points: {p['contact_candidates']} contact candidates, {p['aux']} auxiliary, "
+                 f"{p['self_penetration_spheres']} self-penetration spheres ({p['self_collision_pairs']} pairs)")
+    _emit(as_json, s, "\n".join(lines))
+
+
+@hands_grp.command("export")
+@_hand_arg
+@click.option("--format", "fmt", type=click.Choice(["usd", "urdf", "mjcf"]), required=True)
+@click.option("--out", required=True, help="Output file (.usda for usd, .urdf, .xml for mjcf).")
+@_ann_opt
+@json_option
+def hands_export(name, fmt, out, annotations, as_json):
+    """Export a hand as USD, URDF or MJCF (URDF/MJCF get a .cordex.json annotation file beside them)."""
+    from .hands import export_hand, load_hand
+
+    written = export_hand(load_hand(name, annotations), fmt, out)
+    _emit(as_json, {"hand": name, "format": fmt, "written": written}, "wrote " + ", ".join(written))
+
+
+# ----------------------------------------------------------------------------------- objects
+@main.group("objects")
+def objects_grp():
+    """Objects: generate categories, import meshes, inspect assets."""
+
+
+@objects_grp.command("categories")
+@json_option
+def objects_categories(as_json):
+    """List the categories, their designated fingers and every parameter range."""
+    from .objects import CATEGORIES, parameter_ranges
+
+    data = {c.name: {"description": c.description, "designated_fingers": list(c.designated_fingers), "density": c.density,
+                     "size_range_m": list(c.size_range), "parameters": {k: list(v) for k, v in parameter_ranges(c.name).items()}}
+            for c in CATEGORIES.values()}
+    lines = []
+    for n, d in data.items():
+        lines.append(f"{n:13s} fingers {','.join(d['designated_fingers']):20s} {d['description']}")
+        for k, v in d["parameters"].items():
+            if v[0] != "palette":
+                lines.append(f"    {k:24s} {v[0]:.4g} .. {v[1]:.4g} m" if "tilt" not in k else f"    {k:24s} {v[0]:.4g} .. {v[1]:.4g} rad")
+    _emit(as_json, {"categories": data}, "\n".join(lines))
+
+
+@objects_grp.command("generate")
+@click.option("--category", required=True, help="One of the nine categories (see `cordex objects categories`).")
+@click.option("--count", default=1, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--start", default=0, show_default=True, help="Index of the first object of the seed's stream.")
+@click.option("--out", required=True, help="Output folder (one .usda per object).")
+@json_option
+def objects_generate(category, count, seed, start, out, as_json):
+    """Generate COUNT objects of a category (deterministic per seed and index; resumable)."""
+    from .objects import generate_batch
+
+    def progress(rec):
+        if not as_json:
+            click.echo(f"  {rec['status']:7s} {rec['path']}")
+
+    recs = generate_batch(category, count, seed, out, start=start, progress=progress)
+    written = sum(r["status"] == "written" for r in recs)
+    _emit(as_json, {"category": category, "seed": seed, "out": out, "written": written, "kept": len(recs) - written, "objects": recs},
+          f"{category}: wrote {written}, kept {len(recs) - written} objects in {out}")
+
+
+@objects_grp.command("import")
+@click.argument("mesh")
+@click.option("--category", required=True)
+@click.option("--functional", multiple=True, required=True, help="Region spec, e.g. trigger=box:x0,y0,z0,x1,y1,z1 (repeatable).")
+@click.option("--avoid", multiple=True, help="Avoidance region spec (repeatable).")
+@click.option("--out", required=True, help="Output .usda file.")
+@click.option("--units", default="m", show_default=True, help="Units of the file: m, cm, mm, in, or auto.")
+@click.option("--name", default=None, help="Object name (default: the file name).")
+@click.option("--fingers", default=None, help="Designated fingers, comma-separated (default: the category's).")
+@click.option("--collision", type=click.Choice(["coacd", "hull"]), default="coacd", show_default=True,
+              help="Collision geometry: convex decomposition (CoACD) or a single convex hull.")
+@json_option
+def objects_import(mesh, category, functional, avoid, out, units, name, fingers, collision, as_json):
+    """Import a user mesh (OBJ/STL/PLY/GLB/OFF) as a labelled, watertight object asset.
+
+    \b
+    Region specs (coordinates in the file's own units and frame):
+      [NAME=]box:xmin,ymin,zmin,xmax,ymax,zmax   [NAME=]sphere:x,y,z,r
+      [NAME=]plane:nx,ny,nz,d                    [NAME=]faces:0,5,7-12 | faces:FILE
+      [NAME=]group:SUBMESH
+    """
+    from .objects import import_mesh
+    from .scenes.object_usd import write_object_usd
+
+    asset = import_mesh(mesh, category, list(functional), list(avoid), units=units, name=name,
+                        fingers=fingers.split(",") if fingers else None, collision=collision)
+    write_object_usd(asset, out)
+    s = asset.summary()
+    s.update(out=out, repairs=asset.metadata["repairs"])
+    _emit(as_json, s, f"wrote {out}: {s['faces']} faces, regions {', '.join(s['regions'])}, "
+                      f"{s['collision_pieces']} collision pieces" + (f"; repaired: {'; '.join(s['repairs'])}" if s["repairs"] else ""))
+
+
+@objects_grp.command("show")
+@click.argument("path")
+@json_option
+def objects_show(path, as_json):
+    """Describe an object USD file (validates it)."""
+    from .scenes.object_usd import read_object_usd
+
+    s = read_object_usd(path).summary()
+    lines = [f"{s['name']} ({s['category']}): {s['vertices']} vertices, {s['faces']} faces, extent {s['extent_m']} m, {s['mass_kg']} kg",
+             f"  designated fingers: {', '.join(s['designated_fingers'])}; {s['collision_pieces']} collision pieces"]
+    lines += [f"  {k}: {v['faces']} faces, {v['area_cm2']} cm^2" for k, v in s["regions"].items()]
+    _emit(as_json, s, "\n".join(lines))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

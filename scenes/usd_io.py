@@ -1,0 +1,116 @@
+"""Shared USD plumbing: stage creation with cordex's units, atomic saving, safe opening."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from ..errors import CordexError
+
+SCHEMA_VERSION = 1
+
+
+def _pxr():
+    try:
+        import newton_usd_schemas  # noqa: F401  (registers Newton's schemas before the registry is used)
+    except ImportError:  # pragma: no cover - optional
+        pass
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, Vt
+
+    return Gf, Sdf, Usd, UsdGeom, UsdPhysics, Vt
+
+
+def new_stage():
+    """An in-memory stage in metres / kilograms, Z up."""
+    _, _, Usd, UsdGeom, UsdPhysics, _ = _pxr()
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    UsdPhysics.SetStageKilogramsPerUnit(stage, 1.0)
+    return stage
+
+
+def save_stage(stage, path: str):
+    """Write ``stage`` to ``path`` atomically (a temporary file in the same folder, then rename)."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    base, ext = os.path.splitext(os.path.basename(path))
+    if ext not in (".usd", ".usda", ".usdc"):
+        raise CordexError(path, "USD output must end in .usd, .usda or .usdc")
+    tmp = os.path.join(folder, f".{base}.tmp{os.getpid()}{ext}")
+    try:
+        if not stage.GetRootLayer().Export(tmp):
+            raise CordexError(path, "USD could not write the file")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def open_stage(path: str):
+    """Open a USD file, turning USD's exceptions into a CordexError that names the file."""
+    _, _, Usd, _, _, _ = _pxr()
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise CordexError(path, "no such file")
+    try:
+        stage = Usd.Stage.Open(path)
+    except Exception as e:  # pxr.Tf.ErrorException
+        raise CordexError(path, f"not a readable USD file ({str(e).strip().splitlines()[-1][:200]})") from None
+    if stage is None:
+        raise CordexError(path, "not a readable USD file")
+    return stage
+
+
+def default_prim(stage, path: str, kind: str):
+    prim = stage.GetDefaultPrim()
+    if not prim or not prim.IsValid():
+        raise CordexError(path, "USD file has no default prim")
+    got = get_attr(prim, "cordex:kind")
+    if got != kind:
+        raise CordexError(f"{path}:{prim.GetPath()}", f"is not a cordex {kind} (cordex:kind = {got!r})")
+    version = get_attr(prim, "cordex:schemaVersion")
+    if version is None or int(version) > SCHEMA_VERSION:
+        raise CordexError(f"{path}:{prim.GetPath()}", f"unsupported cordex schema version {version!r}")
+    return prim
+
+
+def set_attr(prim, name: str, type_name: str, value):
+    """Create (custom) and set an attribute; ``type_name`` is an Sdf.ValueTypeNames member name."""
+    _, Sdf, _, _, _, Vt = _pxr()
+    vt = getattr(Sdf.ValueTypeNames, type_name)
+    attr = prim.CreateAttribute(name, vt, custom=True)
+    if isinstance(value, np.ndarray):
+        value = _to_vt(Vt, type_name, value)
+    attr.Set(value)
+    return attr
+
+
+def _to_vt(Vt, type_name: str, value: np.ndarray):
+    table = {
+        "Point3fArray": Vt.Vec3fArray, "Vector3fArray": Vt.Vec3fArray, "Float3Array": Vt.Vec3fArray,
+        "Color3fArray": Vt.Vec3fArray, "Normal3fArray": Vt.Vec3fArray,
+        "Point3dArray": Vt.Vec3dArray, "Double3Array": Vt.Vec3dArray, "Vector3dArray": Vt.Vec3dArray,
+        "DoubleArray": Vt.DoubleArray, "FloatArray": Vt.FloatArray, "IntArray": Vt.IntArray,
+    }
+    if type_name in table:
+        return table[type_name].FromNumpy(np.ascontiguousarray(value))
+    return value
+
+
+def get_attr(prim, name: str, default=None):
+    attr = prim.GetAttribute(name)
+    if not attr or not attr.HasAuthoredValue():
+        return default
+    return attr.Get()
+
+
+def get_array(prim, name: str, dtype=np.float64, where: str = "", required: bool = True):
+    v = get_attr(prim, name)
+    if v is None:
+        if required:
+            raise CordexError(f"{where or prim.GetPath()}", f"missing attribute '{name}'")
+        return None
+    return np.array(v, dtype=dtype)

@@ -1,0 +1,46 @@
+import os
+
+import numpy as np
+import pytest
+
+import cordex_warp  # noqa: F401  (registers Newton's USD schemas first)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _quiet_warp():
+    from cordex_warp.warp_setup import init_warp
+
+    init_warp()
+
+
+@pytest.fixture(scope="session")
+def hands():
+    from cordex_warp.hands import load_hand
+
+    return {n: load_hand(n) for n in ("shadow", "inspire")}
+
+
+@pytest.fixture(scope="session")
+def exported(tmp_path_factory, hands):
+    """Every built-in hand exported once in every format: {(hand, fmt): path}."""
+    from cordex_warp.hands import export_hand
+
+    d = tmp_path_factory.mktemp("hands")
+    out = {}
+    for name, h in hands.items():
+        for fmt, ext in (("usd", "usda"), ("urdf", "urdf"), ("mjcf", "xml")):
+            p = str(d / f"{name}.{ext}")
+            export_hand(h, fmt, p)
+            out[(name, fmt)] = p
+    return out
+
+
+def random_grasps(hand, n, rng, spread=0.3):
+    from cordex_warp.transforms import quat_normalize
+
+    return rng.normal(size=(n, 3)) * spread, quat_normalize(rng.normal(size=(n, 4))), hand.random_q(n, rng)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(int.from_bytes(os.urandom(4), "little"))

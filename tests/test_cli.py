@@ -1,0 +1,111 @@
+"""The cordex command: help, JSON summaries, determinism, errors and exit codes."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cordex_warp.cli import main
+
+
+def run(*args, ok=True):
+    r = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    if ok:
+        assert r.exit_code == 0, r.output
+    return r
+
+
+def run_json(*args):
+    return json.loads(run(*args, "--json").stdout)
+
+
+@pytest.mark.parametrize("cmd", [[], ["run"], ["hands"], ["hands", "show"], ["hands", "export"], ["objects"],
+                                 ["objects", "generate"], ["objects", "import"], ["objects", "categories"], ["objects", "show"]])
+def test_every_command_has_help(cmd):
+    out = run(*cmd, "--help").output
+    assert "Usage:" in out and len(out) > 100
+
+
+def test_hands_list_show_export(tmp_path):
+    assert {h["name"] for h in run_json("hands", "list")["hands"]} == {"shadow", "inspire"}
+    s = run_json("hands", "show", "inspire")
+    assert s["dof"] == 6 and len(s["joints"]) == 12 and set(s["fingertips"]) == {"thumb", "index", "middle", "ring", "little"}
+    assert sum(j["mimic"] is not None for j in s["joints"]) == 6
+    assert "mimic" in run("hands", "show", "inspire").output
+    out = tmp_path / "shadow.urdf"
+    r = run_json("hands", "export", "shadow", "--format", "urdf", "--out", out)
+    assert str(out) in r["written"] and os.path.exists(tmp_path / "shadow.cordex.json")
+    # the exported file with its annotation file loads back as the same hand
+    assert run_json("hands", "show", out)["dof"] == 22
+
+
+def test_objects_generate_is_deterministic_and_resumable(tmp_path):
+    a = run_json("objects", "generate", "--category", "hammer", "--count", 2, "--seed", 11, "--out", tmp_path / "a")
+    assert a["written"] == 2 and a["kept"] == 0
+    b = run_json("objects", "generate", "--category", "hammer", "--count", 2, "--seed", 11, "--out", tmp_path / "b")
+    for f in os.listdir(tmp_path / "a"):
+        assert open(tmp_path / "a" / f, "rb").read() == open(tmp_path / "b" / f, "rb").read()
+    again = run_json("objects", "generate", "--category", "hammer", "--count", 2, "--seed", 11, "--out", tmp_path / "a")
+    assert again["kept"] == 2 and again["written"] == 0
+    assert b["objects"][0]["name"] == "hammer_s11_0000"
+    shown = run_json("objects", "show", tmp_path / "a" / "hammer_s11_0001.usda")
+    assert "functional_grip" in shown["regions"] and shown["designated_fingers"] == ["thumb", "index", "middle"]
+    cats = run_json("objects", "categories")["categories"]
+    assert len(cats) == 9 and "trigger_height" in cats["drill"]["parameters"]
+
+
+def test_objects_import_cli(tmp_path):
+    import trimesh
+
+    from cordex_warp.objects import generate_object
+
+    a = generate_object("pipette", 0, 0)
+    src = tmp_path / "pip.stl"
+    trimesh.Trimesh(a.vertices * 100, a.faces).export(src)  # centimetres
+    top = a.vertices[:, 2].max() * 100
+    out = tmp_path / "pip.usda"
+    r = run_json("objects", "import", src, "--category", "pipette", "--functional", f"button=plane:0,0,1,{top - 0.5}",
+                 "--avoid", f"tip=plane:0,0,-1,{-a.vertices[:, 2].min() * 100 - 1}", "--units", "cm", "--collision", "hull", "--out", out)
+    assert r["out"] == str(out) and set(r["regions"]) == {"functional_button", "avoid_tip"}
+    assert os.path.exists(out)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["objects", "generate", "--category", "toaster", "--out", "X"], "category 'toaster'"),
+    (["hands", "show", "robotiq"], "robotiq"),
+    (["objects", "show", "missing.usda"], "missing.usda"),
+    (["objects", "import", "missing.obj", "--category", "drill", "--functional", "plane:0,0,1,0", "--out", "o.usda"], "missing.obj"),
+    (["hands", "export", "shadow", "--format", "usd", "--out", "x.txt"], "x.txt"),
+])
+def test_errors_exit_nonzero_and_name_the_input(tmp_path, args, needle):
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        r = CliRunner().invoke(main, args)
+    finally:
+        os.chdir(cwd)
+    assert r.exit_code == 2, r.output
+    assert needle in r.stderr and r.stderr.startswith("error:")
+    assert not [f for f in os.listdir(tmp_path) if f.endswith((".usda", ".usd"))]  # no partial output
+
+
+def test_main_job_on_builtin_default(tmp_path):
+    s = run_json("run", "--out", tmp_path / "out", "--count", 1, "--category", "drill", "--category", "syringe")
+    assert s["objects"]["written"] == 2 and {h["name"] for h in s["hands"]} == {"shadow", "inspire"}
+    assert s["newton"]["loaded"] == 4
+    again = run_json("run", "--out", tmp_path / "out", "--count", 1, "--category", "drill", "--category", "syringe", "--no-newton")
+    assert again["objects"]["kept"] == 2
+
+
+def test_console_script_entry_point():
+    r = subprocess.run([sys.executable, "-m", "cordex_warp.cli", "hands", "show", "shadow", "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["dof"] == 22
+    r = subprocess.run([sys.executable, "-m", "cordex_warp.cli", "objects", "generate", "--category", "nope", "--out", "x"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "nope" in r.stderr
+    np.testing.assert_equal(r.stdout, "")
