@@ -56,6 +56,8 @@ def main():
     Stages so far:
       objects   generate the nine categories, import your own meshes (USD assets)
       hands     built-in Shadow / Inspire hands, any MJCF/URDF hand, export
+      contacts  candidate contacts per fingertip (from labelled regions, for now)
+      adapt     batched grasp optimisation in Warp kernels
       run       the main job on a built-in default
     """
 
@@ -243,6 +245,55 @@ def objects_show(path, as_json):
     lines = [f"{s['name']} ({s['category']}): {s['vertices']} vertices, {s['faces']} faces, extent {s['extent_m']} m, {s['mass_kg']} kg",
              f"  designated fingers: {', '.join(s['designated_fingers'])}; {s['collision_pieces']} collision pieces"]
     lines += [f"  {k}: {v['faces']} faces, {v['area_cm2']} cm^2" for k, v in s["regions"].items()]
+    _emit(as_json, s, "\n".join(lines))
+
+
+# ----------------------------------------------------------------------------------- contacts
+@main.group("contacts")
+def contacts_grp():
+    """Contact sets: K candidate contacts per fingertip, in the object frame."""
+
+
+@contacts_grp.command("from-regions")
+@click.argument("object_usd")
+@click.option("--out", required=True, help="Output contacts .json file.")
+@click.option("--k", default=3, show_default=True, help="Candidates per finger.")
+@click.option("--seed", default=0, show_default=True)
+@json_option
+def contacts_from_regions(object_usd, out, k, seed, as_json):
+    """Candidates for the designated fingers from the object's functional region(s)."""
+    from .contacts import from_regions
+    from .scenes.object_usd import read_object_usd
+
+    cs = from_regions(read_object_usd(object_usd), object_usd, k=k, seed=seed)
+    cs.save(out)
+    s = {"out": out, "object": cs.object_name, "fingers": {f: len(c["confidence"]) for f, c in cs.fingers.items()}}
+    _emit(as_json, s, f"wrote {out}: " + ", ".join(f"{f} ({n} candidates)" for f, n in s["fingers"].items()))
+
+
+# ----------------------------------------------------------------------------------- adapt
+@main.command("adapt")
+@click.option("--hand", required=True, help="Built-in hand name or hand file.")
+@click.option("--object", "objects", multiple=True, required=True, help="Object USD (repeatable; batched in one launch).")
+@click.option("--contacts", "contacts", multiple=True, required=True, help="Contacts file per object, same order.")
+@click.option("--num", default=16, show_default=True, help="Grasps per object.")
+@click.option("--iterations", default=600, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--samples", default=2048, show_default=True, help="Object surface samples for the penetration term.")
+@click.option("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu).")
+@click.option("--annotations", default=None, help="Annotation file for an MJCF/URDF hand.")
+@click.option("--out", required=True, help="Output grasp set (.npz).")
+@json_option
+def adapt_cmd(hand, objects, contacts, num, iterations, seed, samples, device, annotations, out, as_json):
+    """Optimise NUM grasps per object against its contact candidates (physics-informed adaptation)."""
+    from .adapt import AdaptConfig, adapt_files
+
+    cfg = AdaptConfig(iterations=iterations, seed=seed, num_samples=samples)
+    s = adapt_files(hand, list(objects), list(contacts), num, out, device=device, config=cfg, annotations=annotations)
+    lines = [f"wrote {s['grasps']} {s['hand']} grasps to {out} in {s['seconds']} s ({s['grasps_per_s']} grasps/s on {s['device']})",
+             f"  median contact distance {s['contact_distance_mm']:.2f} mm, penetration {s['penetration_mm']:.2f} mm, "
+             f"energy {s['energy_initial']:.2f} -> {s['energy']:.3f}; {100 * s['within_2mm_and_1mm']:.0f}% within 2 mm / 1 mm"]
+    lines += [f"  {o['object']}: contact {o['contact_distance_mm']:.2f} mm, penetration {o['penetration_mm']:.2f} mm" for o in s["objects"]]
     _emit(as_json, s, "\n".join(lines))
 
 

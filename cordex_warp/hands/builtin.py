@@ -157,12 +157,15 @@ def inspire() -> HandModel:
         b.capsule(d, dist_r, tip - dist_r)
         b.finger(name, (p, prox_r, prox_len), (d, dist_r, tip - dist_r), tip, dist_r)
     # thumb: yaw about -z swings it from beside the palm to in front of it; the pitch chain flexes
-    # towards the local -y, which faces the fingers once the thumb is opposed.
-    z_l = np.array([1.0, 0.0, 0.6]) / np.linalg.norm([1.0, 0.0, 0.6])
+    # towards the local -y, which faces the fingers once the thumb is opposed. Base, elevation and
+    # the turn of the thumb about its own axis are chosen so that the thumb and index pads can
+    # oppose each other in a pinch (pad normals within ~20 degrees of anti-parallel at 2 cm).
+    z_l = np.array([1.0, 0.0, 1.0]) / np.linalg.norm([1.0, 0.0, 1.0])  # 45 degrees up from the palm plane
     y_l = np.array([0.0, 1.0, 0.0])
     R_tb = np.stack([np.cross(y_l, z_l), y_l, z_l], axis=1)
+    R_tb = _rot_about(z_l, -np.pi / 2) @ R_tb  # turn the pad to face the fingers once opposed
     th_len, th_r = (0.040, 0.028, 0.030), (0.0095, 0.0085, 0.008)
-    b.link("thumb_base", "palm", "thumb_yaw_joint", (0.030, -0.010, 0.035), axis=(0, 0, -1), limits=(0.0, 1.30), open_q=1.0)
+    b.link("thumb_base", "palm", "thumb_yaw_joint", (0.030, -0.012, 0.030), axis=(0, 0, -1), limits=(0.0, 1.30), open_q=1.0)
     tp = b.link("thumb_proximal", "thumb_base", "thumb_pitch_joint", (0.010, -0.004, 0.006), mat_to_quat(R_tb),
                 axis=(1, 0, 0), limits=(0.0, 0.68), close=1.0)
     tm = b.link("thumb_middle", "thumb_proximal", "thumb_middle_joint", (0, 0, th_len[0]), axis=(1, 0, 0),
@@ -177,6 +180,12 @@ def inspire() -> HandModel:
     b.aux.append(face_grid(0, (0.0, -palm_half[1], 0.055), (0.03, 0, 0), (0, 0, 0.035), (0, -1, 0), 3, 3))
     b.spheres.append(face_grid(0, (0.0, 0.0, 0.055), (0.03, 0, 0), (0, 0, 0.035), (0, -1, 0), 3, 3, radius=palm_half[1]))
     return b.build("Inspire RH56-style hand (6 actuators, 12 joints with mimic couplings), capsule/box collision model")
+
+
+def _rot_about(axis, angle: float) -> np.ndarray:
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
 BUILTIN = {"shadow": shadow, "inspire": inspire}

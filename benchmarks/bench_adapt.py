@@ -1,0 +1,190 @@
+"""Benchmark: grasp energy + gradient (Warp vs the torch reference) and adaptation throughput.
+
+    python benchmarks/bench_adapt.py --device cuda:0            # the issue's sizes: 4096 grasps, 2048 samples
+    python benchmarks/bench_adapt.py --device cpu --grasps 64 --iterations 20 --torch-grasps 64   # smoke test
+
+For each hand: energy + gradient of 4096 grasps on a generated drill sampled with 2048 surface
+points, Warp (one CUDA graph: FK, six terms, backward) against the plain torch reference
+(:mod:`cordex_warp.adapt_reference`, float32, chunked over grasps) on the same device; their
+values are compared on a subset in float64; then end-to-end adaptation throughput (optimised
+grasps per second at a realistic iteration count). Prints a table and writes JSON (--out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import subprocess
+import time
+
+import numpy as np
+
+
+def _sync(device):
+    import warp as wp
+
+    wp.synchronize_device(device)
+
+
+def bench_hand(hand_name, args, device):
+    import torch
+    import warp as wp
+
+    from cordex_warp.adapt import AdaptConfig, Adapter
+    from cordex_warp.adapt_reference import TorchEnergy
+    from cordex_warp.contacts import from_regions
+    from cordex_warp.hands import load_hand
+    from cordex_warp.kernels.losses import EnergyData, grasp_energy
+    from cordex_warp.objects import generate_object
+    from cordex_warp.transforms import wxyz_to_xyzw
+
+    hand = load_hand(hand_name)
+    asset = generate_object(args.category, 0, 0)
+    cs = from_regions(asset)
+    cfg = AdaptConfig(num_samples=args.samples, iterations=args.iterations, seed=0)
+    ad = Adapter(hand, [asset], [cs], device, cfg)
+    n = args.grasps
+    obj, rp, rq, q, hs, osel = ad.initial_grasps(n)
+    rp = rp * 0.9  # closer to the object, so every term is active
+    m = ad.model
+    d = EnergyData.zeros(m, n, requires_grad=True)
+    d.grasp_object.assign(obj.astype(np.int32))
+    d.fk.root_pos.assign(rp.astype(np.float32))
+    d.fk.root_quat.assign(wxyz_to_xyzw(rq).astype(np.float32))
+    d.fk.q.assign(q.astype(np.float32))
+    d.hand_sel.assign(hs)
+    d.obj_sel.assign(osel)
+    ones = wp.ones(n, dtype=float, device=device)
+    tape = wp.Tape()
+
+    def warp_eval():
+        tape.reset()
+        d.fk.root_pos.grad.zero_()
+        d.fk.root_quat.grad.zero_()
+        d.fk.q.grad.zero_()
+        with tape:
+            grasp_energy(m, d)
+        tape.backward(grads={d.total: ones})
+
+    warp_eval()
+    _sync(device)
+    is_cuda = wp.get_device(device).is_cuda
+    graph = None
+    if is_cuda:
+        with wp.ScopedCapture(device=device) as cap:
+            warp_eval()
+        graph = cap.graph
+    times = []
+    for _ in range(args.repeats):
+        t = time.perf_counter()
+        if graph is not None:
+            wp.capture_launch(graph)
+        else:
+            warp_eval()
+        _sync(device)
+        times.append(time.perf_counter() - t)
+    warp_ms = statistics.median(times) * 1e3
+    w_terms = d.terms.numpy()
+    w_gq = d.fk.q.grad.numpy()
+
+    # torch reference, same device, float32, energy + gradient chunked over grasps
+    tdev = "cuda" if is_cuda else "cpu"
+    nt = min(args.torch_grasps, n)
+    ref = TorchEnergy(hand, ad.objects.vertices, ad.objects.faces, ad.objects.samples.numpy(), ad.cand_host[0],
+                      ad.cand_host[1], ad.weights, ad.cfg.alpha, device=tdev, dtype=torch.float32)
+
+    def T(x, dt=torch.float32):
+        return torch.as_tensor(np.asarray(x), device=tdev, dtype=dt)
+
+    def torch_eval(k0, k1, r=ref, dt=torch.float32):
+        qt = T(q[k0:k1].astype(np.float32), dt).requires_grad_(True)
+        pt = T(rp[k0:k1].astype(np.float32), dt).requires_grad_(True)
+        rt = T(rq[k0:k1].astype(np.float32), dt).requires_grad_(True)
+        terms = r.terms(pt, rt, qt, T(obj[k0:k1], torch.long), T(hs[k0:k1], torch.long), T(osel[k0:k1], torch.long))
+        r.total(terms).sum().backward()
+        return terms.detach(), qt.grad
+
+    def torch_all():
+        for k in range(0, nt, args.chunk):
+            torch_eval(k, min(k + args.chunk, nt))
+        if is_cuda:
+            torch.cuda.synchronize()
+
+    torch_all()  # warm-up
+    ttimes = []
+    for _ in range(max(1, args.torch_repeats)):
+        t = time.perf_counter()
+        torch_all()
+        ttimes.append(time.perf_counter() - t)
+    torch_ms = statistics.median(ttimes) * 1e3 * (n / nt)  # scaled to the same number of grasps
+    # agreement on a subset, reference in float64
+    ref64 = TorchEnergy(hand, ad.objects.vertices, ad.objects.faces, ad.objects.samples.numpy(), ad.cand_host[0],
+                        ad.cand_host[1], ad.weights, ad.cfg.alpha, device=tdev, dtype=torch.float64)
+    k = min(args.check, n)
+    t64, g64 = torch_eval(0, k, ref64, torch.float64)
+    t64, g64 = t64.cpu().numpy(), g64.cpu().numpy()
+    term_err = float(np.abs(w_terms[:k] - t64).max() / max(np.abs(t64).max(), 1e-12))
+    grad_err = float(np.linalg.norm(w_gq[:k] - g64) / max(np.linalg.norm(g64), 1e-12))
+
+    # end-to-end adaptation throughput (modules warm from a short run first)
+    Adapter(hand, [asset], [cs], device, AdaptConfig(num_samples=args.samples, iterations=3, seed=1)).run(8)
+    _sync(device)
+    t = time.perf_counter()
+    res = ad.run(n)
+    _sync(device)
+    run_s = time.perf_counter() - t
+    cd = np.nanmax(res["contact_distance"], axis=1) * 1000
+    return {
+        "hand": hand_name, "dof": hand.dof, "grasps": n, "samples": args.samples, "torch_grasps_timed": nt,
+        "warp_ms": warp_ms, "torch_ms": torch_ms, "speedup": torch_ms / warp_ms,
+        "term_rel_err": term_err, "grad_rel_err": grad_err,
+        "iterations": args.iterations, "adapt_s": run_s, "grasps_per_s": n / run_s,
+        "median_contact_mm": float(np.nanmedian(cd)), "median_penetration_mm": float(np.median(res["penetration"]) * 1000),
+        "energy_initial": float(np.median(res["energy_initial"])), "energy_final": float(np.median(res["energy"])),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--hands", default="inspire,shadow")
+    ap.add_argument("--category", default="drill")
+    ap.add_argument("--grasps", type=int, default=4096)
+    ap.add_argument("--samples", type=int, default=2048)
+    ap.add_argument("--iterations", type=int, default=600)
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--torch-grasps", type=int, default=4096, help="grasps the torch reference is timed on (time scaled)")
+    ap.add_argument("--torch-repeats", type=int, default=3)
+    ap.add_argument("--chunk", type=int, default=512)
+    ap.add_argument("--check", type=int, default=128)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+
+    from cordex_warp.warp_setup import init_warp
+
+    device = init_warp(args.device)
+    import warp as wp
+
+    rows = [bench_hand(h, args, device) for h in args.hands.split(",")]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        commit = ""
+    info = {"device": wp.get_device(device).name if hasattr(wp.get_device(device), "name") else str(device),
+            "device_alias": str(device), "date": time.strftime("%Y-%m-%d"), "commit": commit, "host": platform.node(), "rows": rows}
+    print(f"\ndevice {info['device']} ({device}), {args.grasps} grasps, {args.samples} samples, commit {commit}")
+    print(f"{'hand':8s} {'warp e+g ms':>12s} {'torch e+g ms':>13s} {'speedup':>8s} {'term err':>9s} {'grad err':>9s} "
+          f"{'iters':>6s} {'adapt s':>8s} {'grasps/s':>9s} {'contact mm':>10s} {'pen mm':>7s}")
+    for r in rows:
+        print(f"{r['hand']:8s} {r['warp_ms']:12.3f} {r['torch_ms']:13.1f} {r['speedup']:7.1f}x {r['term_rel_err']:9.1e} "
+              f"{r['grad_rel_err']:9.1e} {r['iterations']:6d} {r['adapt_s']:8.2f} {r['grasps_per_s']:9.0f} "
+              f"{r['median_contact_mm']:10.2f} {r['median_penetration_mm']:7.2f}")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(info, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,432 @@
+"""Physics-informed grasp adaptation (the "Adapt" stage): batched annealed optimisation.
+
+Given a hand, objects and a contact set per object, :class:`Adapter` initialises N grasps per
+object around the candidate contacts (hand facing them from a random direction in a cone about
+their mean normal, jittered, joints near open), then runs the DexGraspNet-style optimiser of
+:mod:`cordex_warp.kernels.optimize` on the energy of :mod:`cordex_warp.kernels.losses`:
+RMS-normalised gradient steps, Metropolis acceptance under an annealed temperature, and at every
+step a resampling of which candidate each finger targets (object side: weighted by confidence;
+hand side: any candidate point on the finger's middle or distal link), so the optimisation itself
+resolves ambiguous transfers. All objects of a call share one launch. Deterministic for a seed
+on the CPU.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .errors import CordexError
+from .geometry import ObjectBatch
+from .kernels.fk import HandArrays, full_joint_q
+from .kernels.losses import TERMS, EnergyData, EnergyModel, grasp_energy
+from .kernels.optimize import _accept, _resample, _step_q, _step_quat, _step_vec3, _tick
+from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_between, wxyz_to_xyzw, xyzw_to_wxyz
+
+DEFAULT_WEIGHTS = {"prior": 1.0e5, "stab": 30.0, "aux": 10.0, "joint": 10.0, "pen": 1000.0, "spen": 10.0}
+DEFAULT_ALPHA = 2.0e-4  # m^2: a 90 degree normal mismatch costs as much as a 1.4 cm offset
+
+
+@dataclass
+class AdaptConfig:
+    iterations: int = 600
+    step_size: float = 0.01  # per RMS-normalised step: metres, radians, quaternion units
+    step_decay: float = 0.95
+    temperature: float = 18.0
+    temp_decay: float = 0.95
+    ema: float = 0.9  # DexGraspNet: 0.98; a shorter memory converges faster at a few hundred iterations
+    switch_prob: float = 0.5
+    switch_until: float = 0.75  # fraction of the iterations after which candidates stay fixed
+    init_close: tuple = (0.0, 0.5)  # pre-shapes: the open pose closed by this fraction of the range
+    init_offset: float = 0.02  # metres: normal offset of the second correspondence of each pad
+    init_lift: float = 0.005  # metres: the start is lifted this far off the surface
+    joint_jitter: float = 0.1
+    init_candidates: int = 16  # starts tried per grasp; the one of lowest energy is optimised
+    num_samples: int = 2048
+    seed: int = 0
+    weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
+    alpha: float = DEFAULT_ALPHA
+
+    @property
+    def step_every(self) -> int:
+        """Decay the step 60 times over the run (to 5 % of the initial step). DexGraspNet decays
+        every 50 of its 6000 iterations; at a few hundred iterations that would stop the hand
+        long before it reaches its targets."""
+        return max(1, self.iterations // 60)
+
+    @property
+    def temp_every(self) -> int:  # DexGraspNet: every 30 of 6000
+        return max(1, self.iterations // 200)
+
+
+def _candidate_tables(hand, contact_sets, objects):
+    """Object candidates (O, F, K) and their CDFs; hand candidate indices per finger."""
+    F = len(hand.fingers)
+    K = max(1, max(cs.max_candidates for cs in contact_sets))
+    O = len(contact_sets)
+    pos = np.zeros((O, F, K, 3))
+    nrm = np.zeros((O, F, K, 3))
+    nrm[..., 2] = 1.0
+    cdf = np.ones((O, F, K))
+    count = np.zeros((O, F), np.int32)
+    for o, cs in enumerate(contact_sets):
+        for f, c in cs.fingers.items():
+            if f not in hand.fingers:
+                raise CordexError(f"contacts for '{objects[o]}'", f"finger '{f}' is not a finger of hand '{hand.name}' "
+                                  f"({', '.join(hand.fingers)})")
+            fi, k = hand.fingers.index(f), len(c["confidence"])
+            pos[o, fi, :k], nrm[o, fi, :k] = c["position"], c["normal"]
+            w = np.asarray(c["confidence"], np.float64)
+            cdf[o, fi, :k] = np.cumsum(w) / w.sum()
+            count[o, fi] = k
+    start, idx = [0], []
+    base = hand.point_slices["contact"].start
+    for fi in range(F):
+        sel = np.nonzero(hand.contacts.finger == fi)[0]
+        if len(sel) == 0:
+            raise CordexError(f"hand '{hand.name}'", f"finger '{hand.fingers[fi]}' has no contact candidates")
+        idx.extend((base + sel).tolist())
+        start.append(len(idx))
+    return pos, nrm, cdf, count, np.array(start, np.int32), np.array(idx, np.int32)
+
+
+class Adapter:
+    """Batched adaptation of one hand to one or more objects."""
+
+    def __init__(self, hand, assets, contact_sets, device=None, config: AdaptConfig | None = None):
+        if len(assets) != len(contact_sets) or not assets:
+            raise CordexError("adapt", "need one contact set per object")
+        self.hand, self.assets, self.contact_sets = hand, list(assets), list(contact_sets)
+        self.cfg = config or AdaptConfig()
+        self.device = wp.get_device(device)
+        for k in self.cfg.weights:
+            if k not in TERMS:
+                raise CordexError(f"weight '{k}'", f"unknown energy term (terms: {', '.join(TERMS)})")
+        self.weights = {**DEFAULT_WEIGHTS, **self.cfg.weights}
+        self.hand_arrays = HandArrays.from_model(hand, self.device)
+        self.objects = ObjectBatch.from_assets(self.assets, self.device, self.cfg.num_samples, self.cfg.seed)
+        pos, nrm, cdf, count, cs, ci = _candidate_tables(hand, self.contact_sets, [a.name for a in self.assets])
+        self.cand_host = (pos, nrm, cdf, count)
+        self.model = EnergyModel.build(hand, self.hand_arrays, self.objects, pos, nrm, self.weights, self.cfg.alpha)
+        dev = self.device
+        self.obj_cdf = wp.array(cdf.astype(np.float32), dtype=float, device=dev)
+        self.obj_count = wp.array(count, dtype=wp.int32, device=dev)
+        self.cand_start = wp.array(cs, dtype=wp.int32, device=dev)
+        self.cand_idx = wp.array(ci, dtype=wp.int32, device=dev)
+        self._cand_idx_host, self._cand_start_host = ci, cs
+
+    # ------------------------------------------------------------------ initialisation
+    def initial_grasps(self, per_object: int):
+        """Host-side initial state (object frame): root pos, quat (wxyz), q, selections.
+
+        Each grasp tries ``init_candidates`` starts. A start picks a pre-shape (the open pose
+        closed by a random fraction in ``init_close``) and places the hand so that the fingertip
+        pads of the fingers with targets sit on their targets with the pad normals against the
+        surface normals: a least-squares rigid fit (Kabsch) of pad points and pad-normal offsets
+        to target points and normal offsets when two or more fingers have targets; for one finger
+        the pad is aligned and the roll about the normal is random; without targets the palm faces
+        the object from a random direction. The start of lowest energy (penetration included)
+        is kept, lifted ``init_lift`` off the surface.
+        """
+        h, cfg = self.hand, self.cfg
+        rng = np.random.default_rng(cfg.seed)
+        pos_c, nrm_c, cdf, count = self.cand_host
+        F = len(h.fingers)
+        n = per_object * len(self.assets)
+        obj = np.repeat(np.arange(len(self.assets)), per_object)
+        M = max(1, cfg.init_candidates)
+        fracs = np.linspace(cfg.init_close[0], cfg.init_close[1], 8)
+        qpre = np.clip(h.open_pose + fracs[:, None] * h.close_direction * (h.upper - h.lower), h.lower, h.upper)
+        eye = np.tile([1.0, 0, 0, 0], (len(fracs), 1))
+        pads, pad_n = h.points_numpy(np.zeros((len(fracs), 3)), eye, qpre, "fingertip")  # (S, F, 3)
+        palm = h.aux.pos[h.aux.link == 0]
+        palm_c = palm.mean(0) if len(palm) else np.zeros(3)
+        cand_p, cand_q = np.zeros((n, M, 3)), np.zeros((n, M, 4))
+        cand_k = np.zeros((n, M), np.int64)
+        hand_sel = np.zeros((n, F), np.int32)
+        obj_sel = -np.ones((n, F), np.int32)
+        for i in range(n):
+            o = obj[i]
+            tf = np.nonzero(count[o] > 0)[0]
+            for f in range(F):
+                a_, b_ = self._cand_start_host[f], self._cand_start_host[f + 1]
+                hand_sel[i, f] = self._cand_idx_host[rng.integers(a_, b_)]
+                if count[o, f] > 0:
+                    obj_sel[i, f] = min(int(np.searchsorted(cdf[o, f, : count[o, f]], rng.random())), count[o, f] - 1)
+            tgt = np.array([pos_c[o, f, obj_sel[i, f]] for f in tf]).reshape(-1, 3)
+            tn = np.array([nrm_c[o, f, obj_sel[i, f]] for f in tf]).reshape(-1, 3)
+            for j in range(M):
+                k = int(rng.integers(len(fracs)))
+                cand_k[i, j] = k
+                if len(tf) >= 2:
+                    src = np.concatenate([pads[k, tf], pads[k, tf] + cfg.init_offset * pad_n[k, tf]])
+                    dst = np.concatenate([tgt, tgt - cfg.init_offset * tn])
+                    R, t = _kabsch(src, dst)
+                elif len(tf) == 1:
+                    R = quat_to_mat(axis_angle_quat(tn[0], rng.uniform(0, 2 * np.pi))) @ quat_to_mat(rotation_between(pad_n[k, tf[0]], -tn[0]))
+                    t = tgt[0] - R @ pads[k, tf[0]]
+                else:
+                    u = rng.normal(size=3)
+                    u /= np.linalg.norm(u)
+                    R = quat_to_mat(axis_angle_quat(u, rng.uniform(0, 2 * np.pi))) @ _frame_with_y(u)
+                    ext = float((self.assets[o].vertices @ u).max())
+                    t = u * (ext + 0.01) - R @ palm_c
+                    tn = u[None]
+                lift = tn.mean(0)
+                lift = lift / np.linalg.norm(lift) if np.linalg.norm(lift) > 1e-6 else np.zeros(3)
+                cand_p[i, j] = t + cfg.init_lift * lift
+                cand_q[i, j] = mat_to_quat(R)
+        qc = qpre[cand_k]  # (n, M, dof)
+        qc = np.clip(qc + rng.normal(0, cfg.joint_jitter, qc.shape), h.lower, h.upper)
+        b = self._lowest_energy(obj, cand_p, cand_q, qc, hand_sel, obj_sel)
+        r = np.arange(n)
+        return obj, cand_p[r, b], cand_q[r, b], qc[r, b], hand_sel, obj_sel
+
+    def _lowest_energy(self, obj, cand_p, cand_q, q, hand_sel, obj_sel) -> np.ndarray:
+        n, keep = cand_p.shape[:2]
+        if keep == 1:
+            return np.zeros(n, np.int64)
+        d = EnergyData.zeros(self.model, n * keep, requires_grad=False)
+        rep = lambda x: np.repeat(x, keep, axis=0)  # noqa: E731
+        d.grasp_object.assign(rep(obj).astype(np.int32))
+        d.fk.root_pos.assign(cand_p.reshape(-1, 3).astype(np.float32))
+        d.fk.root_quat.assign(wxyz_to_xyzw(cand_q.reshape(-1, 4)).astype(np.float32))
+        d.fk.q.assign(q.reshape(-1, q.shape[-1]).astype(np.float32))
+        d.hand_sel.assign(rep(hand_sel))
+        d.obj_sel.assign(rep(obj_sel))
+        grasp_energy(self.model, d)
+        e = d.total.numpy().reshape(n, keep)
+        return np.argmin(np.where(np.isfinite(e), e, np.inf), axis=1)
+
+    # ------------------------------------------------------------------ optimisation
+    def run(self, per_object: int, iterations: int | None = None, capture: bool | None = None) -> dict:
+        """Optimise ``per_object`` grasps on every object; returns host arrays (see :func:`grasps.GraspSet`)."""
+        cfg = self.cfg
+        if iterations is not None:
+            cfg.iterations = int(iterations)
+        obj, rp, rq, q, hs, osel = self.initial_grasps(per_object)
+        n = len(obj)
+        dev, m = self.device, self.model
+        d = EnergyData.zeros(m, n, requires_grad=True)
+        d.grasp_object.assign(obj.astype(np.int32))
+        d.fk.root_pos.assign(rp.astype(np.float32))
+        d.fk.root_quat.assign(wxyz_to_xyzw(rq).astype(np.float32))
+        d.fk.q.assign(q.astype(np.float32))
+        d.hand_sel.assign(hs)
+        d.obj_sel.assign(osel)
+        old = EnergyData.zeros(m, n, requires_grad=False)
+        g_old = (wp.zeros_like(d.fk.root_pos), wp.zeros_like(d.fk.root_quat), wp.zeros_like(d.fk.q))
+        ema = (wp.zeros_like(d.fk.root_pos), wp.zeros_like(d.fk.root_quat), wp.zeros_like(d.fk.q))
+        it = wp.zeros(1, dtype=wp.int32, device=dev)
+        accepted = wp.zeros(n, dtype=wp.int32, device=dev)
+        ones = wp.ones(n, dtype=float, device=dev)
+        tape = wp.Tape()
+
+        def energy_and_grad():
+            tape.reset()
+            d.fk.root_pos.grad.zero_()
+            d.fk.root_quat.grad.zero_()
+            d.fk.q.grad.zero_()
+            with tape:
+                grasp_energy(m, d)
+            tape.backward(grads={d.total: ones})
+
+        sched = (cfg.step_size, cfg.step_decay, cfg.step_every, cfg.ema)
+
+        def iteration():
+            for a, b in ((d.fk.root_pos, old.fk.root_pos), (d.fk.root_quat, old.fk.root_quat), (d.fk.q, old.fk.q),
+                         (d.hand_sel, old.hand_sel), (d.obj_sel, old.obj_sel), (d.total, old.total)):
+                wp.copy(b, a)
+            for a, b in zip((d.fk.root_pos.grad, d.fk.root_quat.grad, d.fk.q.grad), g_old):
+                wp.copy(b, a)
+            wp.launch(_step_vec3, dim=n, inputs=[*sched, it, d.fk.root_pos, g_old[0], ema[0]], device=dev)
+            wp.launch(_step_quat, dim=n, inputs=[*sched, it, d.fk.root_quat, g_old[1], ema[1]], device=dev)
+            wp.launch(_step_q, dim=(n, self.hand.dof), inputs=[*sched, it, m.lower, m.upper, d.fk.q, g_old[2], ema[2]], device=dev)
+            wp.launch(_resample, dim=(n, m.num_fingers), inputs=[cfg.seed, cfg.switch_prob, max(1, int(cfg.switch_until * cfg.iterations)), self.cand_start, self.cand_idx,
+                                                                 self.obj_cdf, self.obj_count, it, d.grasp_object],
+                      outputs=[d.hand_sel, d.obj_sel], device=dev)
+            energy_and_grad()
+            wp.launch(_accept, dim=n, inputs=[cfg.seed, cfg.temperature, cfg.temp_decay, cfg.temp_every, it, old.total,
+                                              old.fk.root_pos, old.fk.root_quat, old.fk.q, *g_old, old.hand_sel, old.obj_sel,
+                                              d.total, d.fk.root_pos, d.fk.root_quat, d.fk.q, d.fk.root_pos.grad,
+                                              d.fk.root_quat.grad, d.fk.q.grad, d.hand_sel, d.obj_sel, accepted], device=dev)
+            wp.launch(_tick, dim=1, inputs=[it], device=dev)
+
+        energy_and_grad()
+        e0 = d.total.numpy().copy()
+        use_graph = (self.device.is_cuda if capture is None else capture) and cfg.iterations > 1
+        if use_graph:
+            iteration()  # warm up (module loads) outside the capture
+            with wp.ScopedCapture(device=dev) as cap:
+                iteration()
+            for _ in range(cfg.iterations - 2):
+                wp.capture_launch(cap.graph)
+        else:
+            for _ in range(cfg.iterations):
+                iteration()
+        # final energy terms at the accepted state
+        grasp_energy(m, d)
+        full_joint_q(m.hand, d.fk)
+        wp.synchronize_device(dev)
+        return self._results(d, obj, e0, accepted.numpy())
+
+    # ------------------------------------------------------------------ metrics
+    def _results(self, d: EnergyData, obj, e0, accepted) -> dict:
+        h = self.hand
+        rp, rq, q = d.fk.root_pos.numpy(), xyzw_to_wxyz(d.fk.root_quat.numpy()), d.fk.q.numpy()
+        pts = d.fk.point_pos.numpy()
+        hs, osel = d.hand_sel.numpy(), d.obj_sel.numpy()
+        pos_c = self.cand_host[0]
+        n, F = hs.shape
+        contact = np.full((n, F), np.nan)
+        surface = np.full((n, F), np.nan)
+        import trimesh
+
+        meshes = [a.trimesh() for a in self.assets]
+        hp = pts[np.arange(n)[:, None], hs]  # (N, F, 3)
+        for o, mesh in enumerate(meshes):
+            sel = obj == o
+            if not sel.any():
+                continue
+            _, dist, _ = trimesh.proximity.closest_point(mesh, hp[sel].reshape(-1, 3))
+            surface[sel] = dist.reshape(-1, F)
+        has = osel >= 0
+        tgt = pos_c[obj[:, None], np.arange(F)[None], np.maximum(osel, 0)]
+        contact[has] = surface[has]
+        target = np.full((n, F), np.nan)
+        target[has] = np.linalg.norm(hp - tgt, axis=-1)[has]
+        pen = self.penetration_depth(d, obj, meshes)
+        return {
+            "root_pos": rp.astype(np.float64), "root_quat": rq.astype(np.float64), "q": q.astype(np.float64),
+            "q_full": d.fk.q_full.numpy().astype(np.float64), "object_index": obj.astype(np.int32),
+            "hand_point": hs.astype(np.int32), "object_candidate": osel.astype(np.int32),
+            "terms": d.terms.numpy().astype(np.float64), "energy": d.total.numpy().astype(np.float64),
+            "energy_initial": e0.astype(np.float64), "contact_distance": contact, "target_distance": target,
+            "surface_distance": surface,
+            "penetration": pen, "accepted_steps": accepted.astype(np.int32),
+            "joint_violation": np.maximum(np.maximum(q - h.upper, h.lower - q), 0).max(1),
+        }
+
+    def penetration_depth(self, d: EnergyData, obj, meshes) -> np.ndarray:
+        """Deepest interpenetration per grasp (metres): object samples in hand primitives and hand
+        keypoint spheres in the object, measured on the host with trimesh (an independent check)."""
+        h = self.hand
+        lp = d.fk.link_pose.numpy()
+        samples = self.objects.samples.numpy()
+        pts = d.fk.point_pos.numpy()[:, h.point_slices["sphere"]]
+        rad = h.spheres.radius
+        out = np.zeros(len(obj))
+        for i in range(len(obj)):
+            s = samples[obj[i]]
+            best = 0.0
+            for g in h.geoms:
+                X = lp[i, g.link]
+                R = quat_to_mat(np.array([X[6], X[3], X[4], X[5]])) @ g.pose.R
+                p = quat_to_mat(np.array([X[6], X[3], X[4], X[5]])) @ g.pose.p + X[:3]
+                loc = (s - p) @ R
+                if g.kind == "capsule":
+                    z = np.clip(loc[:, 2], -g.size[1], g.size[1])
+                    dep = g.size[0] - np.linalg.norm(loc - np.stack([0 * z, 0 * z, z], 1), axis=1)
+                elif g.kind == "box":
+                    dep = np.min(np.asarray(g.size) - np.abs(loc), axis=1)
+                elif g.kind == "sphere":
+                    dep = g.size[0] - np.linalg.norm(loc, axis=1)
+                else:
+                    dep = np.minimum(g.size[0] - np.linalg.norm(loc[:, :2], axis=1), g.size[1] - np.abs(loc[:, 2]))
+                best = max(best, float(dep.max()))
+            sd = -meshes[obj[i]].nearest.signed_distance(pts[i])  # trimesh: positive inside
+            inside = rad - sd
+            best = max(best, float(inside.max(initial=0.0)))
+            out[i] = best
+        return out
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray):
+    """Rotation R and translation t minimising sum |R src + t - dst|^2 (proper rotation)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    H = (src - cs).T @ (dst - cd)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cd - R @ cs
+
+
+def _sample_cone(rng, axis, half_angle):
+    cos_t = rng.uniform(np.cos(half_angle), 1.0)
+    phi = rng.uniform(0, 2 * np.pi)
+    a = axis / np.linalg.norm(axis)
+    helper = np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 1.0, 0])
+    x = np.cross(a, helper)
+    x /= np.linalg.norm(x)
+    y = np.cross(a, x)
+    sin_t = np.sqrt(1 - cos_t**2)
+    return cos_t * a + sin_t * (np.cos(phi) * x + np.sin(phi) * y)
+
+
+def _frame_with_y(u):
+    """Rotation whose -y axis (the palm normal) is -u, i.e. whose +y is u."""
+    y = u / np.linalg.norm(u)
+    helper = np.array([0, 0, 1.0]) if abs(y[2]) < 0.9 else np.array([1.0, 0, 0])
+    z = helper - np.dot(helper, y) * y
+    z /= np.linalg.norm(z)
+    return np.stack([np.cross(y, z), y, z], axis=1)
+
+
+
+def adapt_files(hand_name: str, object_paths: list[str], contact_paths: list[str], num: int, out: str,
+                device=None, config: AdaptConfig | None = None, annotations: str | None = None) -> dict:
+    """Read a hand, objects (USD) and contact files, adapt ``num`` grasps per object, write ``out``."""
+    import time
+
+    from .contacts import ContactSet
+    from .grasps import save_grasps
+    from .hands import load_hand
+    from .scenes.object_usd import read_object_usd
+    from .warp_setup import init_warp
+
+    if num < 1:
+        raise CordexError(f"--num {num}", "must be >= 1")
+    if len(contact_paths) != len(object_paths):
+        raise CordexError("--contacts", f"give one contacts file per object ({len(object_paths)} objects, {len(contact_paths)} contacts)")
+    if not out.endswith(".npz"):
+        raise CordexError(out, "the grasp set is written as .npz")
+    device = init_warp(device)
+    hand = load_hand(hand_name, annotations)
+    assets = [read_object_usd(p) for p in object_paths]
+    sets = []
+    for a, cp in zip(assets, contact_paths):
+        cs = ContactSet.load(cp)
+        cs.validate(cp, a)
+        if cs.object_name and cs.object_name != a.name:
+            raise CordexError(cp, f"contacts are for object '{cs.object_name}', not '{a.name}'")
+        sets.append(cs)
+    cfg = config or AdaptConfig()
+    t0 = time.time()
+    ad = Adapter(hand, assets, sets, device, cfg)
+    res = ad.run(num)
+    seconds = time.time() - t0
+    meta = {"hand": hand.name, "hand_source": hand.source, "actuated": list(hand.actuated), "joints": hand.joint_names,
+            "fingers": list(hand.fingers), "terms": list(TERMS),
+            "hand_point_links": [hand.links[i].name for i in hand.points.link],
+            "objects": [{"name": a.name, "path": os.path.abspath(p)} for a, p in zip(assets, object_paths)],
+            "contacts": [os.path.abspath(c) for c in contact_paths],
+            "config": {k: (v if not isinstance(v, tuple) else list(v)) for k, v in cfg.__dict__.items()},
+            "weights": ad.weights, "device": str(device)}
+    save_grasps(out, meta, res)
+    cd = np.nanmax(res["contact_distance"], axis=1) * 1000
+    pen = res["penetration"] * 1000
+    per_object = []
+    for o, a in enumerate(assets):
+        sel = res["object_index"] == o
+        per_object.append({"object": a.name, "grasps": int(sel.sum()),
+                           "contact_distance_mm": float(np.nanmedian(cd[sel])), "penetration_mm": float(np.median(pen[sel])),
+                           "energy": float(np.median(res["energy"][sel]))})
+    return {"grasps": int(len(cd)), "out": out, "hand": hand.name, "device": str(device), "iterations": cfg.iterations,
+            "contact_distance_mm": float(np.nanmedian(cd)), "penetration_mm": float(np.median(pen)),
+            "energy_initial": float(np.median(res["energy_initial"])), "energy": float(np.median(res["energy"])),
+            "within_2mm_and_1mm": float(np.mean((cd < 2.0) & (pen < 1.0))),
+            "joints_within_limits": bool(np.all(res["joint_violation"] <= 1e-6)),
+            "seconds": round(seconds, 3), "grasps_per_s": round(len(cd) / max(seconds, 1e-9), 2), "objects": per_object}

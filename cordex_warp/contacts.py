@@ -1,0 +1,158 @@
+"""Contact sets: per fingertip, up to K candidate contact points on an object (object frame).
+
+File format (JSON, ``"format": "cordex-contacts"``, ``"version": 1``)::
+
+    {
+      "format": "cordex-contacts", "version": 1,
+      "object": "drill_s0_0000.usda",      # path relative to this file (or absolute)
+      "object_name": "drill_s0_0000",
+      "frame": "object",                    # positions in the object's canonical frame, metres
+      "source": "regions",                  # "regions" (from labels), "transfer", "user", ...
+      "fingers": {
+        "index": [{"position": [x, y, z], "normal": [nx, ny, nz], "confidence": 0.5}, ...]
+      }
+    }
+
+Fingers not listed have no prior target: the optimiser only asks them for stable contact.
+Normals are outward unit surface normals; confidences are positive and need not sum to 1.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import CordexError
+from .hands.model import FINGERS
+
+FORMAT, VERSION = "cordex-contacts", 1
+MAX_SURFACE_DISTANCE = 0.005  # metres: candidates farther than this from the surface are rejected
+
+
+@dataclass
+class ContactSet:
+    object_name: str
+    fingers: dict[str, dict]  # finger -> {"position": (K,3), "normal": (K,3), "confidence": (K,)}
+    object_path: str | None = None
+    source: str = "user"
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def max_candidates(self) -> int:
+        return max((len(v["confidence"]) for v in self.fingers.values()), default=0)
+
+    def validate(self, where: str, asset=None) -> "ContactSet":
+        if not self.fingers:
+            raise CordexError(where, "contact set lists no fingers")
+        for f, c in self.fingers.items():
+            if f not in FINGERS:
+                raise CordexError(where, f"unknown finger '{f}' (use {', '.join(FINGERS)})")
+            pos, nrm, conf = (np.asarray(c[k], np.float64) for k in ("position", "normal", "confidence"))
+            k = len(conf)
+            if k == 0 or pos.shape != (k, 3) or nrm.shape != (k, 3):
+                raise CordexError(f"{where} finger '{f}'", "needs K >= 1 candidates with position, normal, confidence")
+            if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(nrm)) and np.all(np.isfinite(conf))):
+                raise CordexError(f"{where} finger '{f}'", "NaN or infinite values")
+            if np.any(conf <= 0):
+                raise CordexError(f"{where} finger '{f}'", "confidences must be positive")
+            if np.any(np.abs(np.linalg.norm(nrm, axis=1) - 1) > 1e-3):
+                raise CordexError(f"{where} finger '{f}'", "normals must be unit vectors")
+            if asset is not None:
+                import trimesh
+
+                _, dist, _ = trimesh.proximity.closest_point(asset.trimesh(), pos)
+                if np.any(dist > MAX_SURFACE_DISTANCE):
+                    raise CordexError(f"{where} finger '{f}'", f"candidate {int(np.argmax(dist))} is {dist.max() * 1000:.1f} mm "
+                                      f"from the surface of '{asset.name}' (limit {MAX_SURFACE_DISTANCE * 1000:.0f} mm)")
+        return self
+
+    def to_json(self, path: str) -> dict:
+        d = {"format": FORMAT, "version": VERSION, "object_name": self.object_name, "frame": "object", "source": self.source,
+             "fingers": {f: [{"position": np.asarray(c["position"])[i].tolist(), "normal": np.asarray(c["normal"])[i].tolist(),
+                              "confidence": float(np.asarray(c["confidence"])[i])} for i in range(len(c["confidence"]))]
+                         for f, c in self.fingers.items()}, **({"meta": self.meta} if self.meta else {})}
+        if self.object_path:
+            d["object"] = os.path.relpath(os.path.abspath(self.object_path), os.path.dirname(os.path.abspath(path)))
+        return d
+
+    def save(self, path: str):
+        from .hands.formats import write_text_atomic
+
+        write_text_atomic(path, json.dumps(self.to_json(path), indent=1))
+
+    @staticmethod
+    def load(path: str) -> "ContactSet":
+        try:
+            with open(path) as f:
+                d = json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            raise CordexError(path, f"cannot read contacts file: {e}") from None
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            raise CordexError(path, f"not a contacts file (need \"format\": \"{FORMAT}\")")
+        if int(d.get("version", 0)) > VERSION:
+            raise CordexError(path, f"contacts version {d.get('version')} is newer than this cordex ({VERSION})")
+        fingers = {}
+        for f, cands in (d.get("fingers") or {}).items():
+            try:
+                fingers[f] = {"position": np.array([c["position"] for c in cands], np.float64).reshape(-1, 3),
+                              "normal": np.array([c["normal"] for c in cands], np.float64).reshape(-1, 3),
+                              "confidence": np.array([c.get("confidence", 1.0) for c in cands], np.float64)}
+            except (KeyError, TypeError, ValueError):
+                raise CordexError(f"{path} finger '{f}'", "each candidate needs position [3], normal [3], confidence") from None
+        obj = d.get("object")
+        if obj and not os.path.isabs(obj):
+            obj = os.path.join(os.path.dirname(os.path.abspath(path)), obj)
+        return ContactSet(str(d.get("object_name", "")), fingers, obj, str(d.get("source", "user")), d.get("meta", {})).validate(path)
+
+
+def from_regions(asset, object_path: str | None = None, k: int = 3, fingers=None, seed: int = 0, samples: int = 600) -> ContactSet:
+    """Candidates for the designated fingers from the object's functional region(s).
+
+    Each designated finger gets ``k`` candidates: the region is sampled, split into one band per
+    finger along its longest axis when several fingers share it (the first finger in hand order
+    takes the upper/front end), and each band is clustered into ``k`` parts; a candidate is the
+    surface sample nearest its cluster centre, weighted by the cluster's share of the area.
+    """
+    from scipy.cluster.vq import kmeans2
+
+    from .geometry import surface_samples
+
+    fingers = list(fingers or asset.designated_fingers)
+    if not fingers:
+        raise CordexError(f"object '{asset.name}'", "has no designated fingers")
+    mask = asset.region_mask("functional")
+    if not mask.any():
+        raise CordexError(f"object '{asset.name}'", "has no functional region")
+    pts, nrm, _ = surface_samples(asset.vertices, asset.faces, samples, seed, face_mask=mask)
+    order = [f for f in FINGERS if f in fingers]
+    if len(order) > 1:
+        c = pts - pts.mean(0)
+        axis = np.linalg.svd(c, full_matrices=False)[2][0]
+        if axis @ np.array([0.3, 0.0, 1.0]) < 0:  # orient towards up/front
+            axis = -axis
+        t = c @ axis
+        edges = np.quantile(t, np.linspace(0, 1, len(order) + 1))
+        bands = [(t >= edges[len(order) - 1 - i]) & (t <= edges[len(order) - i]) for i in range(len(order))]
+    else:
+        bands = [np.ones(len(pts), bool)]
+    out = {}
+    rng_seed = seed
+    for f, band in zip(order, bands):
+        bp, bn = pts[band], nrm[band]
+        kk = min(k, len(bp))
+        centres, labels = kmeans2(bp, kk, seed=rng_seed, minit="++")
+        rng_seed += 1
+        pos, nn, conf = [], [], []
+        for j in range(kk):
+            members = np.nonzero(labels == j)[0]
+            if len(members) == 0:
+                continue
+            i = members[np.argmin(np.linalg.norm(bp[members] - centres[j], axis=1))]
+            pos.append(bp[i])
+            nn.append(bn[i] / np.linalg.norm(bn[i]))
+            conf.append(len(members) / len(bp))
+        out[f] = {"position": np.array(pos), "normal": np.array(nn), "confidence": np.array(conf)}
+    return ContactSet(asset.name, out, object_path, "regions", {"k": k, "seed": seed}).validate(f"object '{asset.name}'", asset)

@@ -1,0 +1,313 @@
+"""Grasp energy terms, batched over grasps (each grasp on one object of an ObjectBatch).
+
+All terms are per grasp, written into ``terms[n, t]`` (see ``TERMS``) and differentiable with
+``wp.Tape`` with respect to the root pose and joint angles through :mod:`.fk`:
+
+* ``prior``  sum over fingers with a target of ``|h - o|^2 + alpha (1 - n_h . n_o)``: ``h`` the
+  finger's resolved hand contact point, ``n_h`` its *inward* normal (minus the outward normal of
+  the finger surface, so a perfect contact has ``n_h = n_o``), ``o``/``n_o`` the resolved object
+  candidate and its outward normal;
+* ``stab``   sum over fingers of the distance of ``h`` to the nearest object surface point;
+* ``aux``    mean distance of the auxiliary (palm) points to the nearest surface point;
+* ``joint``  L1 violation of the joint limits;
+* ``pen``    object surface samples inside the hand's capsules/boxes (sum of depths) plus hand
+  keypoint spheres inside the object (sum of ``r - signed distance`` where positive);
+* ``spen``   sum over sphere pairs of ``max(0, r_i + r_j - |p_i - p_j|)``.
+
+The total is ``sum_t weight_t * terms[n, t]``. The plain reference is
+:mod:`cordex_warp.adapt_reference` (torch).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .fk import FKData, HandArrays, forward_kinematics
+
+TERMS = ("prior", "stab", "aux", "joint", "pen", "spen")
+T_PRIOR, T_STAB, T_AUX, T_JOINT, T_PEN, T_SPEN = range(6)
+GEOM_CAPSULE, GEOM_BOX, GEOM_SPHERE, GEOM_CYLINDER = 0, 1, 2, 3
+GEOM_KINDS = {"capsule": GEOM_CAPSULE, "box": GEOM_BOX, "sphere": GEOM_SPHERE, "cylinder": GEOM_CYLINDER}
+MAX_QUERY = 1.0e3  # metres: closest-point queries always find the surface
+
+
+@wp.func
+def surface_distance(mesh: wp.uint64, p: wp.vec3):
+    q = wp.mesh_query_point_no_sign(mesh, p, MAX_QUERY)
+    d = float(0.0)
+    if q.result:
+        c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+        diff = p - c
+        d = wp.sqrt(wp.dot(diff, diff) + 1.0e-12)
+    return d
+
+
+@wp.func
+def signed_distance(mesh: wp.uint64, p: wp.vec3):
+    """Distance to the surface, negative inside (winding-number sign, robust on watertight meshes)."""
+    q = wp.mesh_query_point_sign_winding_number(mesh, p, MAX_QUERY, 2.0, 0.5)
+    d = float(0.0)
+    if q.result:
+        c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+        diff = p - c
+        d = q.sign * wp.sqrt(wp.dot(diff, diff) + 1.0e-12)
+    return d
+
+
+@wp.func
+def primitive_depth(kind: int, size: wp.vec3, x: wp.vec3):
+    """Penetration depth (> 0 inside) of point ``x`` given in the primitive's frame."""
+    depth = float(0.0)
+    if kind == GEOM_CAPSULE:
+        z = wp.clamp(x[2], -size[1], size[1])
+        diff = x - wp.vec3(0.0, 0.0, z)
+        depth = size[0] - wp.sqrt(wp.dot(diff, diff) + 1.0e-12)
+    elif kind == GEOM_SPHERE:
+        depth = size[0] - wp.sqrt(wp.dot(x, x) + 1.0e-12)
+    elif kind == GEOM_CYLINDER:
+        radial = size[0] - wp.sqrt(x[0] * x[0] + x[1] * x[1] + 1.0e-12)
+        axial = size[1] - wp.abs(x[2])
+        depth = wp.min(radial, axial)
+    else:
+        depth = wp.min(wp.min(size[0] - wp.abs(x[0]), size[1] - wp.abs(x[1])), size[2] - wp.abs(x[2]))
+    return depth
+
+
+@wp.kernel
+def _contact_terms(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),
+    cand_pos: wp.array3d(dtype=wp.vec3),
+    cand_normal: wp.array3d(dtype=wp.vec3),
+    alpha: float,
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    hand_sel: wp.array2d(dtype=wp.int32),
+    obj_sel: wp.array2d(dtype=wp.int32),
+    point_pos: wp.array2d(dtype=wp.vec3),
+    point_normal: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    terms: wp.array2d(dtype=float),
+):
+    n, f = wp.tid()
+    o = grasp_object[n]
+    hp = hand_sel[n, f]
+    h = point_pos[n, hp]
+    wp.atomic_add(terms, n, T_STAB, surface_distance(mesh_ids[o], h))
+    k = obj_sel[n, f]
+    if k >= 0:
+        d = h - cand_pos[o, f, k]
+        nh = -point_normal[n, hp]
+        wp.atomic_add(terms, n, T_PRIOR, wp.dot(d, d) + alpha * (1.0 - wp.dot(nh, cand_normal[o, f, k])))
+
+
+@wp.kernel
+def _aux_terms(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),
+    aux_start: int,
+    inv_count: float,
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    point_pos: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    terms: wp.array2d(dtype=float),
+):
+    n, a = wp.tid()
+    d = surface_distance(mesh_ids[grasp_object[n]], point_pos[n, aux_start + a])
+    wp.atomic_add(terms, n, T_AUX, d * inv_count)
+
+
+@wp.kernel
+def _joint_terms(
+    # Model:
+    lower: wp.array(dtype=float),
+    upper: wp.array(dtype=float),
+    # Data in:
+    q: wp.array2d(dtype=float),
+    # Data out:
+    terms: wp.array2d(dtype=float),
+):
+    n, j = wp.tid()
+    v = wp.max(q[n, j] - upper[j], 0.0) + wp.max(lower[j] - q[n, j], 0.0)
+    if v > 0.0:
+        wp.atomic_add(terms, n, T_JOINT, v)
+
+
+@wp.kernel
+def _object_in_hand_terms(
+    # Model:
+    geom_link: wp.array(dtype=wp.int32),
+    geom_kind: wp.array(dtype=wp.int32),
+    geom_pose: wp.array(dtype=wp.transform),
+    geom_size: wp.array(dtype=wp.vec3),
+    num_geoms: int,
+    samples: wp.array2d(dtype=wp.vec3),
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    link_pose: wp.array2d(dtype=wp.transform),
+    # Data out:
+    terms: wp.array2d(dtype=float),
+):
+    n, s = wp.tid()
+    x = samples[grasp_object[n], s]
+    for g in range(num_geoms):
+        X = wp.transform_multiply(link_pose[n, geom_link[g]], geom_pose[g])
+        local = wp.transform_point(wp.transform_inverse(X), x)
+        depth = primitive_depth(geom_kind[g], geom_size[g], local)
+        if depth > 0.0:
+            wp.atomic_add(terms, n, T_PEN, depth)
+
+
+@wp.kernel
+def _hand_in_object_terms(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),
+    sphere_start: int,
+    point_radius: wp.array(dtype=float),
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    point_pos: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    terms: wp.array2d(dtype=float),
+):
+    n, i = wp.tid()
+    p = sphere_start + i
+    depth = point_radius[p] - signed_distance(mesh_ids[grasp_object[n]], point_pos[n, p])
+    if depth > 0.0:
+        wp.atomic_add(terms, n, T_PEN, depth)
+
+
+@wp.kernel
+def _self_penetration_terms(
+    # Model:
+    pairs: wp.array(dtype=wp.vec2i),
+    point_radius: wp.array(dtype=float),
+    # Data in:
+    point_pos: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    terms: wp.array2d(dtype=float),
+):
+    n, k = wp.tid()
+    a = pairs[k][0]
+    b = pairs[k][1]
+    diff = point_pos[n, a] - point_pos[n, b]
+    v = point_radius[a] + point_radius[b] - wp.sqrt(wp.dot(diff, diff) + 1.0e-12)
+    if v > 0.0:
+        wp.atomic_add(terms, n, T_SPEN, v)
+
+
+@wp.kernel
+def _total(
+    # Model:
+    weights: wp.array(dtype=float),
+    # Data in:
+    terms: wp.array2d(dtype=float),
+    # Data out:
+    total: wp.array(dtype=float),
+):
+    n = wp.tid()
+    e = float(0.0)
+    for t in range(wp.static(len(TERMS))):
+        e += weights[t] * terms[n, t]
+    total[n] = e
+
+
+@dataclass
+class EnergyModel:
+    """Static tables for the energy: hand geometry, candidate sets, object batch, weights."""
+
+    hand: HandArrays
+    objects: object  # cordex_warp.geometry.ObjectBatch
+    num_fingers: int
+    geom_link: wp.array
+    geom_kind: wp.array
+    geom_pose: wp.array
+    geom_size: wp.array
+    lower: wp.array
+    upper: wp.array
+    pairs: wp.array
+    cand_pos: wp.array  # (O, F, K) object candidates per finger
+    cand_normal: wp.array
+    weights: wp.array  # (len(TERMS),)
+    alpha: float
+    aux_start: int
+    num_aux: int
+    sphere_start: int
+    num_spheres: int
+
+    @staticmethod
+    def build(hand_model, hand: HandArrays, objects, cand_pos: np.ndarray, cand_normal: np.ndarray,
+              weights: dict, alpha: float) -> "EnergyModel":
+        dev = hand.device
+        geoms = hand_model.geoms
+        pose = np.array([np.concatenate([g.pose.p, g.pose.q[1:], g.pose.q[:1]]) for g in geoms], np.float32)
+        size = np.array([list(g.size) + [0.0] * (3 - len(g.size)) for g in geoms], np.float32)
+        sl_aux, sl_sph = hand.point_slices["aux"], hand.point_slices["sphere"]
+        pairs = hand_model.self_collision_pairs + sl_sph.start
+        return EnergyModel(
+            hand=hand, objects=objects, num_fingers=len(hand_model.fingers),
+            geom_link=wp.array(np.array([g.link for g in geoms], np.int32), dtype=wp.int32, device=dev),
+            geom_kind=wp.array(np.array([GEOM_KINDS[g.kind] for g in geoms], np.int32), dtype=wp.int32, device=dev),
+            geom_pose=wp.array(pose, dtype=wp.transform, device=dev),
+            geom_size=wp.array(size, dtype=wp.vec3, device=dev),
+            lower=wp.array(hand_model.lower.astype(np.float32), dtype=float, device=dev),
+            upper=wp.array(hand_model.upper.astype(np.float32), dtype=float, device=dev),
+            pairs=wp.array(pairs.astype(np.int32).reshape(-1, 2), dtype=wp.vec2i, device=dev),
+            cand_pos=wp.array(cand_pos.astype(np.float32), dtype=wp.vec3, device=dev),
+            cand_normal=wp.array(cand_normal.astype(np.float32), dtype=wp.vec3, device=dev),
+            weights=wp.array(np.array([weights[t] for t in TERMS], np.float32), dtype=float, device=dev),
+            alpha=float(alpha), aux_start=sl_aux.start, num_aux=sl_aux.stop - sl_aux.start,
+            sphere_start=sl_sph.start, num_spheres=sl_sph.stop - sl_sph.start,
+        )
+
+
+@dataclass
+class EnergyData:
+    """Per-batch energy state: FK state, selections, per-term values and totals."""
+
+    fk: FKData
+    grasp_object: wp.array  # (N,) int
+    hand_sel: wp.array  # (N, F) global point index of each finger's hand contact point
+    obj_sel: wp.array  # (N, F) object candidate index, -1 for a finger without a target
+    terms: wp.array  # (N, len(TERMS))
+    total: wp.array  # (N,)
+
+    @staticmethod
+    def zeros(m: EnergyModel, n: int, requires_grad: bool = True) -> "EnergyData":
+        dev = m.hand.device
+        return EnergyData(
+            fk=FKData.zeros(m.hand, n, requires_grad=requires_grad),
+            grasp_object=wp.zeros(n, dtype=wp.int32, device=dev),
+            hand_sel=wp.zeros((n, m.num_fingers), dtype=wp.int32, device=dev),
+            obj_sel=wp.full((n, m.num_fingers), -1, dtype=wp.int32, device=dev),
+            terms=wp.zeros((n, len(TERMS)), dtype=float, device=dev, requires_grad=requires_grad),
+            total=wp.zeros(n, dtype=float, device=dev, requires_grad=requires_grad),
+        )
+
+
+def grasp_energy(m: EnergyModel, d: EnergyData):
+    """FK, every energy term and the weighted total for all grasps in ``d`` (tape-differentiable)."""
+    n, dev, o = d.fk.num_grasps, m.hand.device, m.objects
+    d.terms.zero_()
+    forward_kinematics(m.hand, d.fk)
+    wp.launch(_contact_terms, dim=(n, m.num_fingers),
+              inputs=[o.mesh_ids, m.cand_pos, m.cand_normal, m.alpha, d.grasp_object, d.hand_sel, d.obj_sel,
+                      d.fk.point_pos, d.fk.point_normal], outputs=[d.terms], device=dev)
+    if m.num_aux:
+        wp.launch(_aux_terms, dim=(n, m.num_aux), inputs=[o.mesh_ids, m.aux_start, 1.0 / m.num_aux, d.grasp_object, d.fk.point_pos],
+                  outputs=[d.terms], device=dev)
+    wp.launch(_joint_terms, dim=(n, m.hand.dof), inputs=[m.lower, m.upper, d.fk.q], outputs=[d.terms], device=dev)
+    wp.launch(_object_in_hand_terms, dim=(n, o.num_samples),
+              inputs=[m.geom_link, m.geom_kind, m.geom_pose, m.geom_size, m.geom_link.shape[0], o.samples,
+                      d.grasp_object, d.fk.link_pose], outputs=[d.terms], device=dev)
+    if m.num_spheres:
+        wp.launch(_hand_in_object_terms, dim=(n, m.num_spheres),
+                  inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, d.fk.point_pos], outputs=[d.terms], device=dev)
+    if m.pairs.shape[0]:
+        wp.launch(_self_penetration_terms, dim=(n, m.pairs.shape[0]), inputs=[m.pairs, m.hand.point_radius, d.fk.point_pos],
+                  outputs=[d.terms], device=dev)
+    wp.launch(_total, dim=n, inputs=[m.weights, d.terms], outputs=[d.total], device=dev)

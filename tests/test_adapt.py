@@ -1,0 +1,255 @@
+"""Adapt: energy kernels against the torch reference, finite differences, the optimiser, files, CLI."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+import warp as wp
+
+from cordex_warp.adapt import AdaptConfig, Adapter, adapt_files
+from cordex_warp.adapt_reference import TorchEnergy, TorchMesh
+from cordex_warp.contacts import ContactSet, from_regions
+from cordex_warp.errors import CordexError
+from cordex_warp.grasps import load_grasps
+from cordex_warp.kernels.losses import TERMS, EnergyData, grasp_energy
+from cordex_warp.objects import generate_object
+from cordex_warp.objects.asset import ObjectAsset
+from cordex_warp.scenes.object_usd import write_object_usd
+from cordex_warp.transforms import wxyz_to_xyzw
+
+
+def box_asset():
+    m = trimesh.creation.box((0.05, 0.05, 0.12))
+    func = np.nonzero(np.abs(m.face_normals[:, 0]) > 0.5)[0]
+    a = ObjectAsset("box", "test", np.asarray(m.vertices), np.asarray(m.faces), np.full((len(m.faces), 3), 0.6),
+                    {"functional_sides": func}, [np.asarray(m.vertices)], ("thumb", "index"))
+    return a.compute_mass_properties(500.0)
+
+
+def pinch_contacts():
+    return ContactSet("box", {
+        "thumb": {"position": np.array([[0.025, 0.0, 0.0]]), "normal": np.array([[1.0, 0, 0]]), "confidence": np.array([1.0])},
+        "index": {"position": np.array([[-0.025, 0.0, 0.01], [-0.025, 0.0, -0.01]]), "normal": np.array([[-1.0, 0, 0]] * 2),
+                  "confidence": np.array([0.5, 0.5])}})
+
+
+@pytest.fixture(scope="module")
+def drill():
+    return generate_object("drill", 0, 0)
+
+
+def _state(ad, n, shrink=0.85):
+    obj, rp, rq, q, hs, osel = ad.initial_grasps(n)
+    return obj, rp * shrink, rq, q, hs, osel  # pulled towards the object: every term is active
+
+
+def _warp_terms(ad, obj, rp, rq, q, hs, osel):
+    n = len(obj)
+    d = EnergyData.zeros(ad.model, n, requires_grad=True)
+    d.grasp_object.assign(obj.astype(np.int32))
+    d.fk.root_pos.assign(rp.astype(np.float32))
+    d.fk.root_quat.assign(wxyz_to_xyzw(rq).astype(np.float32))
+    d.fk.q.assign(q.astype(np.float32))
+    d.hand_sel.assign(hs)
+    d.obj_sel.assign(osel)
+    tape = wp.Tape()
+    with tape:
+        grasp_energy(ad.model, d)
+    tape.backward(grads={d.total: wp.ones(n, dtype=float, device="cpu")})
+    return d.terms.numpy(), d.total.numpy(), d.fk.q.grad.numpy(), d.fk.root_pos.grad.numpy(), d.fk.root_quat.grad.numpy()
+
+
+def _torch(ad):
+    o = ad.objects
+    return TorchEnergy(ad.hand, o.vertices, o.faces, o.samples.numpy(), ad.cand_host[0], ad.cand_host[1], ad.weights, ad.cfg.alpha)
+
+
+@pytest.mark.parametrize("name", ["inspire", "shadow"])
+def test_energy_and_gradients_match_torch_reference(hands, drill, name):
+    spray = generate_object("spray_bottle", 0, 1)
+    ad = Adapter(hands[name], [drill, spray], [from_regions(drill), from_regions(spray)], "cpu", AdaptConfig(num_samples=256, seed=3))
+    obj, rp, rq, q, hs, osel = _state(ad, 3)
+    terms, total, gq, gp, gr = _warp_terms(ad, obj, rp, rq, q, hs, osel)
+    ref = _torch(ad)
+    T = lambda x: torch.tensor(np.asarray(x, np.float32), dtype=torch.float64)  # noqa: E731
+    qt, pt, rt = T(q).requires_grad_(), T(rp).requires_grad_(), T(rq).requires_grad_()
+    tt = ref.terms(pt, rt, qt, torch.tensor(obj), torch.tensor(hs, dtype=torch.long), torch.tensor(osel, dtype=torch.long))
+    ref.total(tt).sum().backward()
+    tt = tt.detach().numpy()
+    assert (terms[:, TERMS.index("pen")] > 0).any() and (terms[:, TERMS.index("prior")] > 0).all()
+    scale = np.abs(tt).max(0) + 1e-9
+    assert np.all(np.abs(terms - tt) <= 1e-4 * scale + 1e-7)
+    np.testing.assert_allclose(total, ref.total(torch.tensor(tt)).numpy(), rtol=1e-4)
+    for g, r in ((gq, qt.grad), (gp, pt.grad), (gr, rt.grad[:, [1, 2, 3, 0]])):
+        r = r.numpy()
+        assert np.linalg.norm(g - r) <= 1e-4 * np.linalg.norm(r) + 1e-6
+
+
+def test_torch_reference_gradient_matches_finite_differences(hands, drill):
+    ad = Adapter(hands["inspire"], [drill], [from_regions(drill)], "cpu", AdaptConfig(num_samples=128, seed=5))
+    obj, rp, rq, q, hs, osel = _state(ad, 2)
+    ref = _torch(ad)
+    args = (torch.tensor(obj), torch.tensor(hs, dtype=torch.long), torch.tensor(osel, dtype=torch.long))
+
+    def energy(q_, p_):
+        return float(ref.total(ref.terms(torch.tensor(p_), torch.tensor(rq), torch.tensor(q_), *args)).sum())
+
+    qt, pt = torch.tensor(q).requires_grad_(), torch.tensor(rp).requires_grad_()
+    ref.total(ref.terms(pt, torch.tensor(rq), qt, *args)).sum().backward()
+    eps = 1e-7
+    for i in range(2):
+        for j in range(q.shape[1]):
+            a, b = q.copy(), q.copy()
+            a[i, j] += eps
+            b[i, j] -= eps
+            fd = (energy(a, rp) - energy(b, rp)) / (2 * eps)
+            assert fd == pytest.approx(float(qt.grad[i, j]), rel=1e-3, abs=1e-3)
+        for j in range(3):
+            a, b = rp.copy(), rp.copy()
+            a[i, j] += eps
+            b[i, j] -= eps
+            fd = (energy(q, a) - energy(q, b)) / (2 * eps)
+            assert fd == pytest.approx(float(pt.grad[i, j]), rel=1e-3, abs=1e-3)
+
+
+def test_mesh_queries_of_the_reference_against_trimesh(drill):
+    mesh = TorchMesh(drill.vertices, drill.faces, "cpu", torch.float64)
+    pts = np.random.default_rng(0).uniform(drill.vertices.min(0) - 0.02, drill.vertices.max(0) + 0.02, (300, 3))
+    tm = drill.trimesh()
+    _, dist, _ = trimesh.proximity.closest_point(tm, pts)
+    np.testing.assert_allclose(mesh.distance(torch.tensor(pts)).numpy(), dist, atol=1e-7)  # sqrt(d^2 + 1e-12)
+    inside = tm.contains(pts)
+    assert np.array_equal(mesh.winding_number(torch.tensor(pts)).numpy() > 0.5, inside)
+
+
+@pytest.mark.parametrize("name", ["inspire", "shadow"])
+def test_optimiser_lowers_energy_keeps_limits_and_is_deterministic(hands, name):
+    h = hands[name]
+    cfg = AdaptConfig(num_samples=256, iterations=60, seed=11)
+    r1 = Adapter(h, [box_asset()], [pinch_contacts()], "cpu", cfg).run(4)
+    r2 = Adapter(h, [box_asset()], [pinch_contacts()], "cpu", AdaptConfig(num_samples=256, iterations=60, seed=11)).run(4)
+    assert np.median(r1["energy"]) < 0.5 * np.median(r1["energy_initial"])
+    assert np.all(r1["q"] >= h.lower - 1e-6) and np.all(r1["q"] <= h.upper + 1e-6)
+    np.testing.assert_array_equal(r1["q"], r2["q"])
+    np.testing.assert_array_equal(r1["root_pos"], r2["root_pos"])
+    assert np.all(r1["accepted_steps"] > 0)
+    # every finger with a target resolved to one of its candidates, on the right finger's links
+    c = h.points
+    for f in range(len(h.fingers)):
+        assert np.all(c.finger[r1["hand_point"][:, f]] == f)
+        assert np.all(np.isin(c.segment[r1["hand_point"][:, f]], [0, 1]))
+    assert set(np.unique(r1["object_candidate"][:, h.fingers.index("index")])) <= {0, 1}
+
+
+@pytest.mark.parametrize("name", ["inspire", "shadow"])
+def test_contact_prior_alone_reaches_the_targets(hands, name):
+    """With only the contact prior (and joint limits), the optimiser puts the designated
+    fingers on their targets: the optimiser and the gradients do their job end to end."""
+    cfg = AdaptConfig(num_samples=256, iterations=300, seed=2)
+    cfg.weights.update(stab=0.0, aux=0.0, pen=0.0, spen=0.0)
+    r = Adapter(hands[name], [box_asset()], [pinch_contacts()], "cpu", cfg).run(6)
+    target = np.nanmax(r["target_distance"], axis=1)
+    assert np.median(target) < 0.004
+
+
+def test_contacts_from_regions(drill, tmp_path):
+    cs = from_regions(drill, k=3)
+    assert set(cs.fingers) == {"index"}
+    c = cs.fingers["index"]
+    assert len(c["confidence"]) == 3 and c["confidence"].sum() == pytest.approx(1.0)
+    # candidates lie on the functional region (nearest face is labelled functional)
+    _, _, tri = trimesh.proximity.closest_point(drill.trimesh(), c["position"])
+    assert np.all(np.isin(tri, drill.regions["functional_trigger"]))
+    assert np.allclose(np.linalg.norm(c["normal"], axis=1), 1.0)
+    p = str(tmp_path / "c.json")
+    cs.object_path = str(tmp_path / "drill.usda")
+    cs.save(p)
+    back = ContactSet.load(p)
+    np.testing.assert_allclose(back.fingers["index"]["position"], c["position"])
+    assert json.load(open(p))["object"] == "drill.usda"
+    two = from_regions(generate_object("spray_bottle", 0, 0))
+    assert set(two.fingers) == {"index", "middle"}
+    # index takes the upper band of a shared trigger
+    assert two.fingers["index"]["position"][:, 2].mean() > two.fingers["middle"]["position"][:, 2].mean()
+
+
+def test_adapt_files_writes_a_readable_grasp_set(tmp_path, drill):
+    obj = str(tmp_path / "drill.usda")
+    write_object_usd(drill, obj)
+    con = str(tmp_path / "c.json")
+    from_regions(drill, obj).save(con)
+    out = str(tmp_path / "g" / "grasps.npz")
+    s = adapt_files("inspire", [obj], [con], 3, out, device="cpu", config=AdaptConfig(iterations=20, num_samples=256))
+    for k in ("grasps", "out", "contact_distance_mm", "penetration_mm"):
+        assert k in s
+    assert s["grasps"] == 3 and os.path.exists(out)
+    with np.load(out) as z:  # readable without cordex
+        meta = json.loads(str(z["meta"]))
+        assert z["q"].shape == (3, 6) and z["root_quat"].shape == (3, 4)
+    assert meta["format"] == "cordex-grasps" and meta["hand"] == "inspire" and len(meta["joints"]) == 12
+    assert meta["objects"][0]["path"] == os.path.join("..", "drill.usda")
+    meta2, arrays = load_grasps(out)
+    assert os.path.samefile(meta2["objects"][0]["path"], obj)
+    assert np.allclose(np.linalg.norm(arrays["root_quat"], axis=1), 1.0)
+
+
+def test_adapt_bad_inputs(tmp_path, drill):
+    obj = str(tmp_path / "drill.usda")
+    write_object_usd(drill, obj)
+    good = from_regions(drill, obj)
+    out = str(tmp_path / "g.npz")
+    cfg = AdaptConfig(iterations=2, num_samples=64)
+
+    def write(cs, name):
+        p = str(tmp_path / name)
+        cs.save(p)
+        return p
+
+    far = ContactSet(drill.name, {"index": {"position": good.fingers["index"]["position"] + 0.05,
+                                            "normal": good.fingers["index"]["normal"], "confidence": np.ones(3)}})
+    with pytest.raises(CordexError, match="from the surface"):
+        adapt_files("inspire", [obj], [write(far, "far.json")], 2, out, "cpu", cfg)
+    nan = json.load(open(write(good, "nan.json")))
+    nan["fingers"]["index"][0]["position"][0] = float("nan")
+    with open(tmp_path / "nan.json", "w") as f:
+        json.dump(nan, f)
+    with pytest.raises(CordexError, match="NaN"):
+        adapt_files("inspire", [obj], [str(tmp_path / "nan.json")], 2, out, "cpu", cfg)
+    # a finger the hand does not have
+    from cordex_warp.hands import load_hand
+
+    from test_hands import TWO_FINGER_ANN, TWO_FINGER_URDF
+
+    (tmp_path / "gripper.urdf").write_text(TWO_FINGER_URDF)
+    (tmp_path / "gripper.cordex.json").write_text(json.dumps(TWO_FINGER_ANN))
+    wrong = ContactSet(drill.name, {"ring": good.fingers["index"]})
+    with pytest.raises(CordexError, match="not a finger of hand"):
+        Adapter(load_hand(str(tmp_path / "gripper.urdf")), [drill], [wrong], "cpu", cfg)
+    with pytest.raises(CordexError, match="missing mesh prim|no such file"):
+        adapt_files("inspire", [str(tmp_path / "nothing.usda")], [write(good, "g.json")], 2, out, "cpu", cfg)
+    assert not os.path.exists(out)
+    with pytest.raises(CordexError, match="one contacts file per object"):
+        adapt_files("inspire", [obj, obj], [write(good, "g.json")], 2, out, "cpu", cfg)
+
+
+def test_cli_contacts_and_adapt(tmp_path):
+    from click.testing import CliRunner
+
+    from cordex_warp.cli import main
+
+    r = CliRunner()
+    assert r.invoke(main, ["objects", "generate", "--category", "syringe", "--count", "1", "--out", str(tmp_path)]).exit_code == 0
+    obj = str(tmp_path / "syringe_s0_0000.usda")
+    con = str(tmp_path / "c.json")
+    res = r.invoke(main, ["contacts", "from-regions", obj, "--out", con, "--json"])
+    assert res.exit_code == 0 and json.loads(res.stdout)["fingers"] == {"thumb": 3}
+    res = r.invoke(main, ["adapt", "--hand", "shadow", "--object", obj, "--contacts", con, "--num", "2", "--iterations", "5",
+                          "--samples", "128", "--device", "cpu", "--out", str(tmp_path / "g.npz"), "--json"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.stdout)
+    assert s["grasps"] == 2 and {"contact_distance_mm", "penetration_mm", "out"} <= set(s)
+    res = r.invoke(main, ["adapt", "--hand", "shadow", "--object", obj, "--contacts", con, "--num", "0", "--out", str(tmp_path / "x.npz")])
+    assert res.exit_code == 2 and "--num" in res.stderr
