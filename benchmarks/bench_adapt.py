@@ -36,9 +36,8 @@ def bench_hand(hand_name, args, device):
     from cordex_warp.adapt_reference import TorchEnergy
     from cordex_warp.contacts import from_regions
     from cordex_warp.hands import load_hand
-    from cordex_warp.kernels.losses import EnergyData, grasp_energy
+    from cordex_warp.kernels.losses import energy_and_gradient, energy_data
     from cordex_warp.objects import generate_object
-    from cordex_warp.transforms import wxyz_to_xyzw
 
     hand = load_hand(hand_name)
     asset = generate_object(args.category, 0, 0)
@@ -49,24 +48,12 @@ def bench_hand(hand_name, args, device):
     obj, rp, rq, q, hs, osel = ad.initial_grasps(n)
     rp = rp * 0.9  # closer to the object, so every term is active
     m = ad.model
-    d = EnergyData.zeros(m, n, requires_grad=True)
-    d.grasp_object.assign(obj.astype(np.int32))
-    d.fk.root_pos.assign(rp.astype(np.float32))
-    d.fk.root_quat.assign(wxyz_to_xyzw(rq).astype(np.float32))
-    d.fk.q.assign(q.astype(np.float32))
-    d.hand_sel.assign(hs)
-    d.obj_sel.assign(osel)
+    d = energy_data(m, obj, rp, rq, q, hs, osel)
     ones = wp.ones(n, dtype=float, device=device)
     tape = wp.Tape()
 
     def warp_eval():
-        tape.reset()
-        d.fk.root_pos.grad.zero_()
-        d.fk.root_quat.grad.zero_()
-        d.fk.q.grad.zero_()
-        with tape:
-            grasp_energy(m, d)
-        tape.backward(grads={d.total: ones})
+        energy_and_gradient(m, d, tape, ones)
 
     warp_eval()
     _sync(device)

@@ -21,10 +21,11 @@ import warp as wp
 
 from .errors import CordexError
 from .geometry import ObjectBatch
+from .hands.model import SEGMENTS
 from .kernels.fk import HandArrays, full_joint_q
-from .kernels.losses import TERMS, EnergyData, EnergyModel, grasp_energy
+from .kernels.losses import TERMS, EnergyData, EnergyModel, energy_and_gradient, energy_data, grasp_energy
 from .kernels.optimize import _accept, _resample, _step_q, _step_quat, _step_vec3, _tick
-from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_between, wxyz_to_xyzw, xyzw_to_wxyz
+from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_between, xyzw_to_wxyz
 
 DEFAULT_WEIGHTS = {"prior": 1.0e5, "stab": 30.0, "aux": 10.0, "joint": 10.0, "pen": 1000.0, "spen": 10.0}
 DEFAULT_ALPHA = 2.0e-4  # m^2: a 90 degree normal mismatch costs as much as a 1.4 cm offset
@@ -39,6 +40,7 @@ class AdaptConfig:
     temp_decay: float = 0.95
     ema: float = 0.9  # DexGraspNet: 0.98; a shorter memory converges faster at a few hundred iterations
     switch_prob: float = 0.5
+    contact_segments: tuple = ("middle", "distal")  # links whose candidate points a finger may contact with
     switch_until: float = 0.75  # fraction of the iterations after which candidates stay fixed
     init_close: tuple = (0.0, 0.5)  # pre-shapes: the open pose closed by this fraction of the range
     init_offset: float = 0.02  # metres: normal offset of the second correspondence of each pad
@@ -62,7 +64,7 @@ class AdaptConfig:
         return max(1, self.iterations // 200)
 
 
-def _candidate_tables(hand, contact_sets, objects):
+def _candidate_tables(hand, contact_sets, objects, segments=("middle", "distal")):
     """Object candidates (O, F, K) and their CDFs; hand candidate indices per finger."""
     F = len(hand.fingers)
     K = max(1, max(cs.max_candidates for cs in contact_sets))
@@ -85,7 +87,8 @@ def _candidate_tables(hand, contact_sets, objects):
     start, idx = [0], []
     base = hand.point_slices["contact"].start
     for fi in range(F):
-        sel = np.nonzero(hand.contacts.finger == fi)[0]
+        seg_ok = np.isin(hand.contacts.segment, [SEGMENTS.index(x) for x in segments])
+        sel = np.nonzero((hand.contacts.finger == fi) & seg_ok)[0]
         if len(sel) == 0:
             raise CordexError(f"hand '{hand.name}'", f"finger '{hand.fingers[fi]}' has no contact candidates")
         idx.extend((base + sel).tolist())
@@ -108,7 +111,7 @@ class Adapter:
         self.weights = {**DEFAULT_WEIGHTS, **self.cfg.weights}
         self.hand_arrays = HandArrays.from_model(hand, self.device)
         self.objects = ObjectBatch.from_assets(self.assets, self.device, self.cfg.num_samples, self.cfg.seed)
-        pos, nrm, cdf, count, cs, ci = _candidate_tables(hand, self.contact_sets, [a.name for a in self.assets])
+        pos, nrm, cdf, count, cs, ci = _candidate_tables(hand, self.contact_sets, [a.name for a in self.assets], self.cfg.contact_segments)
         self.cand_host = (pos, nrm, cdf, count)
         self.model = EnergyModel.build(hand, self.hand_arrays, self.objects, pos, nrm, self.weights, self.cfg.alpha)
         dev = self.device
@@ -189,14 +192,9 @@ class Adapter:
         n, keep = cand_p.shape[:2]
         if keep == 1:
             return np.zeros(n, np.int64)
-        d = EnergyData.zeros(self.model, n * keep, requires_grad=False)
         rep = lambda x: np.repeat(x, keep, axis=0)  # noqa: E731
-        d.grasp_object.assign(rep(obj).astype(np.int32))
-        d.fk.root_pos.assign(cand_p.reshape(-1, 3).astype(np.float32))
-        d.fk.root_quat.assign(wxyz_to_xyzw(cand_q.reshape(-1, 4)).astype(np.float32))
-        d.fk.q.assign(q.reshape(-1, q.shape[-1]).astype(np.float32))
-        d.hand_sel.assign(rep(hand_sel))
-        d.obj_sel.assign(rep(obj_sel))
+        d = energy_data(self.model, rep(obj), cand_p.reshape(-1, 3), cand_q.reshape(-1, 4), q.reshape(-1, q.shape[-1]),
+                        rep(hand_sel), rep(obj_sel), requires_grad=False)
         grasp_energy(self.model, d)
         e = d.total.numpy().reshape(n, keep)
         return np.argmin(np.where(np.isfinite(e), e, np.inf), axis=1)
@@ -210,13 +208,7 @@ class Adapter:
         obj, rp, rq, q, hs, osel = self.initial_grasps(per_object)
         n = len(obj)
         dev, m = self.device, self.model
-        d = EnergyData.zeros(m, n, requires_grad=True)
-        d.grasp_object.assign(obj.astype(np.int32))
-        d.fk.root_pos.assign(rp.astype(np.float32))
-        d.fk.root_quat.assign(wxyz_to_xyzw(rq).astype(np.float32))
-        d.fk.q.assign(q.astype(np.float32))
-        d.hand_sel.assign(hs)
-        d.obj_sel.assign(osel)
+        d = energy_data(m, obj, rp, rq, q, hs, osel)
         old = EnergyData.zeros(m, n, requires_grad=False)
         g_old = (wp.zeros_like(d.fk.root_pos), wp.zeros_like(d.fk.root_quat), wp.zeros_like(d.fk.q))
         ema = (wp.zeros_like(d.fk.root_pos), wp.zeros_like(d.fk.root_quat), wp.zeros_like(d.fk.q))
@@ -226,13 +218,7 @@ class Adapter:
         tape = wp.Tape()
 
         def energy_and_grad():
-            tape.reset()
-            d.fk.root_pos.grad.zero_()
-            d.fk.root_quat.grad.zero_()
-            d.fk.q.grad.zero_()
-            with tape:
-                grasp_energy(m, d)
-            tape.backward(grads={d.total: ones})
+            energy_and_gradient(m, d, tape, ones)
 
         sched = (cfg.step_size, cfg.step_decay, cfg.step_every, cfg.ema)
 

@@ -289,6 +289,33 @@ class EnergyData:
         )
 
 
+def energy_data(m: EnergyModel, grasp_object, root_pos, root_quat_wxyz, q, hand_sel, obj_sel,
+                requires_grad: bool = True) -> EnergyData:
+    """An :class:`EnergyData` filled from host arrays (root quaternions in (w, x, y, z))."""
+    n = len(grasp_object)
+    d = EnergyData.zeros(m, n, requires_grad=requires_grad)
+    quat = np.asarray(root_quat_wxyz, np.float64).reshape(n, 4)
+    d.grasp_object.assign(np.asarray(grasp_object, np.int32))
+    d.fk.root_pos.assign(np.asarray(root_pos, np.float32).reshape(n, 3))
+    d.fk.root_quat.assign(np.concatenate([quat[:, 1:], quat[:, :1]], axis=1).astype(np.float32))
+    d.fk.q.assign(np.asarray(q, np.float32).reshape(n, -1))
+    d.hand_sel.assign(np.asarray(hand_sel, np.int32))
+    d.obj_sel.assign(np.asarray(obj_sel, np.int32))
+    return d
+
+
+def energy_and_gradient(m: EnergyModel, d: EnergyData, tape, seed):
+    """Energy of every grasp and its gradient (into ``d.fk.root_pos.grad``, ``root_quat.grad``,
+    ``q.grad``); ``seed`` is a ones array of length N. Graph-capturable."""
+    tape.reset()
+    d.fk.root_pos.grad.zero_()
+    d.fk.root_quat.grad.zero_()
+    d.fk.q.grad.zero_()
+    with tape:
+        grasp_energy(m, d)
+    tape.backward(grads={d.total: seed})
+
+
 def grasp_energy(m: EnergyModel, d: EnergyData):
     """FK, every energy term and the weighted total for all grasps in ``d`` (tape-differentiable)."""
     n, dev, o = d.fk.num_grasps, m.hand.device, m.objects

@@ -23,16 +23,11 @@ import numpy as np
 from ..errors import CordexError
 from ..hands.model import SEGMENTS, Geom, HandModel, Joint, Link, PointSet
 from ..transforms import Pose, rotation_between
-from .usd_io import SCHEMA_VERSION, _pxr, default_prim, get_array, get_attr, new_stage, open_stage, save_stage, set_attr
+from .usd_io import SCHEMA_VERSION, _pxr, prim_name as _prim_name, default_prim, get_array, get_attr, new_stage, open_stage, save_stage, set_attr
 
 _KINDS = {"fingertip": "fingertips", "contact": "contacts", "aux": "aux", "sphere": "spheres"}
 DRIVE_KP = 5.0  # N m / rad, default joint drive (verification overrides it)
 DRIVE_KD = 0.2
-
-
-def _prim_name(name: str) -> str:
-    out = "".join(c if (c.isalnum() or c == "_") else "_" for c in name)
-    return out if out and not out[0].isdigit() else f"_{out}"
 
 
 def _gf_pose(Gf, pose: Pose):

@@ -18,14 +18,9 @@ import numpy as np
 
 from ..errors import CordexError
 from ..objects.asset import ObjectAsset
-from .usd_io import SCHEMA_VERSION, _pxr, default_prim, get_attr, new_stage, open_stage, save_stage, set_attr
+from .usd_io import SCHEMA_VERSION, _pxr, prim_name as _prim_name, default_prim, get_attr, new_stage, open_stage, save_stage, set_attr
 
 REGION_FAMILY = "cordex:region"
-
-
-def _prim_name(name: str) -> str:
-    out = "".join(c if (c.isalnum() or c == "_") else "_" for c in name)
-    return out if out and not out[0].isdigit() else f"_{out}"
 
 
 def _define_mesh(stage, path, Gf, Vt, UsdGeom, vertices, faces):

@@ -21,6 +21,12 @@ def _pxr():
     return Gf, Sdf, Usd, UsdGeom, UsdPhysics, Vt
 
 
+def prim_name(name: str) -> str:
+    """A valid USD prim name for ``name`` (other characters become '_')."""
+    out = "".join(c if (c.isalnum() or c == "_") else "_" for c in name)
+    return out if out and not out[0].isdigit() else f"_{out}"
+
+
 def new_stage():
     """An in-memory stage in metres / kilograms, Z up."""
     _, _, Usd, UsdGeom, UsdPhysics, _ = _pxr()

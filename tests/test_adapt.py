@@ -14,11 +14,10 @@ from cordex_warp.adapt_reference import TorchEnergy, TorchMesh
 from cordex_warp.contacts import ContactSet, from_regions
 from cordex_warp.errors import CordexError
 from cordex_warp.grasps import load_grasps
-from cordex_warp.kernels.losses import TERMS, EnergyData, grasp_energy
+from cordex_warp.kernels.losses import TERMS, energy_and_gradient, energy_data
 from cordex_warp.objects import generate_object
 from cordex_warp.objects.asset import ObjectAsset
 from cordex_warp.scenes.object_usd import write_object_usd
-from cordex_warp.transforms import wxyz_to_xyzw
 
 
 def box_asset():
@@ -47,18 +46,8 @@ def _state(ad, n, shrink=0.85):
 
 
 def _warp_terms(ad, obj, rp, rq, q, hs, osel):
-    n = len(obj)
-    d = EnergyData.zeros(ad.model, n, requires_grad=True)
-    d.grasp_object.assign(obj.astype(np.int32))
-    d.fk.root_pos.assign(rp.astype(np.float32))
-    d.fk.root_quat.assign(wxyz_to_xyzw(rq).astype(np.float32))
-    d.fk.q.assign(q.astype(np.float32))
-    d.hand_sel.assign(hs)
-    d.obj_sel.assign(osel)
-    tape = wp.Tape()
-    with tape:
-        grasp_energy(ad.model, d)
-    tape.backward(grads={d.total: wp.ones(n, dtype=float, device="cpu")})
+    d = energy_data(ad.model, obj, rp, rq, q, hs, osel)
+    energy_and_gradient(ad.model, d, wp.Tape(), wp.ones(len(obj), dtype=float, device="cpu"))
     return d.terms.numpy(), d.total.numpy(), d.fk.q.grad.numpy(), d.fk.root_pos.grad.numpy(), d.fk.root_quat.grad.numpy()
 
 
