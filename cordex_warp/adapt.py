@@ -1,8 +1,9 @@
 """Physics-informed grasp adaptation (the "Adapt" stage): batched annealed optimisation.
 
 Given a hand, objects and a contact set per object, :class:`Adapter` initialises N grasps per
-object around the candidate contacts (hand facing them from a random direction in a cone about
-their mean normal, jittered, joints near open), then runs the DexGraspNet-style optimiser of
+object at the candidate contacts (fingertip pads of a near-open pre-shape fitted to the targets,
+the lowest-energy of several starts, see :meth:`Adapter.initial_grasps`), then runs the
+DexGraspNet-style optimiser of
 :mod:`cordex_warp.kernels.optimize` on the energy of :mod:`cordex_warp.kernels.losses`:
 RMS-normalised gradient steps, Metropolis acceptance under an annealed temperature, and at every
 step a resampling of which candidate each finger targets (object side: weighted by confidence;
@@ -338,18 +339,6 @@ def _kabsch(src: np.ndarray, dst: np.ndarray):
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ D @ U.T
     return R, cd - R @ cs
-
-
-def _sample_cone(rng, axis, half_angle):
-    cos_t = rng.uniform(np.cos(half_angle), 1.0)
-    phi = rng.uniform(0, 2 * np.pi)
-    a = axis / np.linalg.norm(axis)
-    helper = np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 1.0, 0])
-    x = np.cross(a, helper)
-    x /= np.linalg.norm(x)
-    y = np.cross(a, x)
-    sin_t = np.sqrt(1 - cos_t**2)
-    return cos_t * a + sin_t * (np.cos(phi) * x + np.sin(phi) * y)
 
 
 def _frame_with_y(u):
