@@ -7,6 +7,7 @@ exits with status 2 and a one-line ``error:`` message naming the input.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 
@@ -58,6 +59,7 @@ def main():
       hands     built-in Shadow / Inspire hands, any MJCF/URDF hand, export
       contacts  candidate contacts per fingertip (from labelled regions, for now)
       adapt     batched grasp optimisation in Warp kernels
+      render    RGB-D datasets by Warp ray casting
       run       the main job on a built-in default
     """
 
@@ -295,6 +297,46 @@ def adapt_cmd(hand, objects, contacts, num, iterations, seed, samples, device, a
              f"energy {s['energy_initial']:.2f} -> {s['energy']:.3f}; {100 * s['within_2mm_and_1mm']:.0f}% within 2 mm / 1 mm"]
     lines += [f"  {o['object']}: contact {o['contact_distance_mm']:.2f} mm, penetration {o['penetration_mm']:.2f} mm" for o in s["objects"]]
     _emit(as_json, s, "\n".join(lines))
+
+
+# ----------------------------------------------------------------------------------- render
+@main.command("render")
+@click.option("--object", "objects", multiple=True, required=True, help="Object USD file or a folder of them (repeatable).")
+@click.option("--views", default=16, show_default=True, help="Views per object.")
+@click.option("--mode", type=click.Choice(["sphere", "cube"]), default="sphere", show_default=True,
+              help="sphere: viewpoints spread on a sphere around each object; cube: the object at a random pose in a 1 m cube.")
+@click.option("--width", default=256, show_default=True)
+@click.option("--height", default=256, show_default=True)
+@click.option("--fov", default=45.0, show_default=True, help="Vertical field of view, degrees.")
+@click.option("--noise", type=click.Choice(["none", "stereo", "tof"]), default="none", show_default=True, help="Depth noise model.")
+@click.option("--points", default=4096, show_default=True, help="Object points sampled per view.")
+@click.option("--shard-size", default=64, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--device", default=None)
+@click.option("--out", required=True, help="Dataset folder (manifest.json + shard_*.npz).")
+@json_option
+def render_cmd(objects, views, mode, width, height, fov, noise, points, shard_size, seed, device, out, as_json):
+    """Render RGB-D views (depth, RGB, part masks, normals, point samples) into a resumable dataset."""
+    from .render import RenderJob, render_dataset
+
+    paths = []
+    for o in objects:
+        if os.path.isdir(o):
+            found = sorted(os.path.join(o, f) for f in os.listdir(o) if f.endswith((".usd", ".usda", ".usdc")))
+            if not found:
+                raise CordexError(o, "folder holds no USD files")
+            paths += found
+        else:
+            paths.append(o)
+
+    def progress(k, n, rate):
+        if not as_json:
+            click.echo(f"  shard {k}/{n}  {rate:.1f} images/s", err=True)
+
+    job = RenderJob(paths, views, width, height, fov, mode, noise, shard_size, points, seed)
+    s = render_dataset(job, out, device=device, progress=progress)
+    _emit(as_json, s, f"{s['views']} views of {len(paths)} objects in {out} ({s['rendered']} rendered, {s['kept']} kept; "
+                      f"{s['images_per_s']} images/s on {s['device']})")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,383 @@
+"""RGB-D rendering of object assets by Warp ray casting (the "Render" stage).
+
+Camera convention: OpenCV pinhole, intrinsics (fx, fy, cx, cy) in pixels, camera frame x right,
+y down, z forward; a camera pose maps camera to world as a position and a (w, x, y, z)
+quaternion. Depth is metric z-depth, 0 where no surface is hit.
+
+:class:`Renderer` holds the meshes on a device; :meth:`Renderer.render` renders a
+:class:`ViewBatch` (any number of views, each seeing any number of object instances) in one
+launch. :func:`sphere_views` gives views around one object (transfer); :func:`cube_views` the
+training set-up (an object at a random pose in a 1 m cube, a random camera looking at it).
+:func:`render_dataset` writes a resumable dataset of NumPy shards (format below).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .errors import CordexError
+from .kernels.raycast import _backproject, _depth_noise, _raycast, _sample_valid
+from .transforms import mat_to_quat, wxyz_to_xyzw
+
+DATASET_FORMAT, DATASET_VERSION = "cordex-renders", 1
+
+
+@dataclass
+class DepthNoise:
+    """Depth sensor noise; ``preset("none" | "stereo" | "tof")`` gives documented defaults."""
+
+    sigma0: float = 0.0005  # m, constant part of the Gaussian noise
+    sigma_z2: float = 0.0015  # 1/m, grows with z^2 (stereo-like)
+    baseline: float = 0.05  # m, for disparity quantisation (0: none)
+    subpixel: float = 8.0  # disparity steps per pixel
+    grazing_cos: float = 0.15  # drop pixels whose |cos(ray, normal)| is below this
+    edge_jump: float = 0.01  # m, a neighbour further than this in depth makes an edge pixel
+    edge_drop: float = 0.5  # probability of dropping an edge pixel
+    missing: float = 0.002  # probability of dropping any pixel
+
+    @staticmethod
+    def preset(name: str) -> "DepthNoise | None":
+        if name == "none":
+            return None
+        if name == "stereo":
+            return DepthNoise()
+        if name == "tof":
+            return DepthNoise(sigma0=0.001, sigma_z2=0.002, baseline=0.0, subpixel=0.0, grazing_cos=0.1, edge_jump=0.01,
+                              edge_drop=0.8, missing=0.001)
+        raise CordexError(f"--noise {name}", "choose none, stereo or tof")
+
+
+@dataclass
+class ViewBatch:
+    """V views of one image size. ``instances[v]`` lists (object index, pose 7: pos + wxyz)."""
+
+    width: int
+    height: int
+    intrinsics: np.ndarray  # (V, 4) fx, fy, cx, cy
+    cam_pose: np.ndarray  # (V, 7) camera-to-world, position + (w, x, y, z)
+    instances: list
+    light_dir: np.ndarray = None  # (V, 3) unit, towards the light, world frame
+    ambient: np.ndarray = None  # (V,)
+    background: np.ndarray = None  # (V, 3)
+    background_noise: np.ndarray = None  # (V,)
+
+    def __post_init__(self):
+        V = len(self.intrinsics)
+        if self.width <= 0 or self.height <= 0:
+            raise CordexError(f"image size {self.width}x{self.height}", "width and height must be positive")
+        k = np.asarray(self.intrinsics, np.float64).reshape(V, 4)
+        if not np.all(np.isfinite(k)) or np.any(k[:, :2] <= 0):
+            bad = int(np.nonzero(~np.all(np.isfinite(k), 1) | np.any(k[:, :2] <= 0, 1))[0][0])
+            raise CordexError(f"view {bad} intrinsics {k[bad].tolist()}", "fx and fy must be positive and finite")
+        self.intrinsics = k
+        self.cam_pose = np.asarray(self.cam_pose, np.float64).reshape(V, 7)
+        if len(self.instances) != V:
+            raise CordexError("views", "one instance list per view needed")
+        self.light_dir = np.tile([0.3, -0.4, 0.87], (V, 1)) if self.light_dir is None else np.asarray(self.light_dir, float)
+        self.light_dir = self.light_dir / np.linalg.norm(self.light_dir, axis=1, keepdims=True)
+        self.ambient = np.full(V, 0.35) if self.ambient is None else np.asarray(self.ambient, float)
+        self.background = np.full((V, 3), 0.5) if self.background is None else np.asarray(self.background, float)
+        self.background_noise = np.zeros(V) if self.background_noise is None else np.asarray(self.background_noise, float)
+
+    def __len__(self):
+        return len(self.intrinsics)
+
+
+def intrinsics_from_fov(width: int, height: int, fov_y_deg: float) -> np.ndarray:
+    fy = 0.5 * height / np.tan(np.deg2rad(fov_y_deg) / 2)
+    return np.array([fy, fy, width / 2.0, height / 2.0])
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Camera-to-world pose (7: pos + wxyz) of an OpenCV camera at ``eye`` looking at ``target``."""
+    eye, target, up = (np.asarray(x, np.float64) for x in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    if abs(np.dot(z, up)) > 0.999:
+        up = np.array([1.0, 0, 0]) if abs(z[0]) < 0.9 else np.array([0, 1.0, 0])
+    x = np.cross(z, up)  # image right; y = z x x points down in the image
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.concatenate([eye, mat_to_quat(np.stack([x, y, z], axis=1))])
+
+
+def fibonacci_sphere(n: int) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * i / n)
+    theta = np.pi * (1 + 5**0.5) * i
+    return np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
+
+
+def sphere_views(asset_index: int, radius: float, n: int, width=256, height=256, fov_y_deg=45.0, rng=None) -> ViewBatch:
+    """``n`` views of an object at the origin from viewpoints spread uniformly on a sphere."""
+    eyes = fibonacci_sphere(n) * radius
+    k = np.tile(intrinsics_from_fov(width, height, fov_y_deg), (n, 1))
+    inst = [[(asset_index, np.array([0, 0, 0, 1.0, 0, 0, 0]))] for _ in range(n)]
+    return _lit(ViewBatch(width, height, k, np.stack([look_at(e, np.zeros(3)) for e in eyes]), inst), rng)
+
+
+def cube_views(asset_indices, n: int, rng: np.random.Generator, width=256, height=256, fov_y_deg=45.0,
+               distance=(0.6, 1.2)) -> ViewBatch:
+    """The paper's training set-up: per view an object at a random pose inside a 1 m cube
+    (centred at the origin), seen from a random camera at ``distance`` looking at the object."""
+    poses, eyes, objs = [], [], []
+    for _ in range(n):
+        o = int(rng.choice(asset_indices))
+        q = rng.normal(size=4)
+        pos = rng.uniform(-0.4, 0.4, 3)
+        poses.append(np.concatenate([pos, q / np.linalg.norm(q)]))
+        d = rng.normal(size=3)
+        eyes.append(pos + d / np.linalg.norm(d) * rng.uniform(*distance))
+        objs.append(o)
+    k = np.tile(intrinsics_from_fov(width, height, fov_y_deg), (n, 1))
+    cams = np.stack([look_at(e, p[:3]) for e, p in zip(eyes, poses)])
+    return _lit(ViewBatch(width, height, k, cams, [[(o, p)] for o, p in zip(objs, poses)]), rng)
+
+
+def _lit(vb: ViewBatch, rng) -> ViewBatch:
+    """Randomised lights and backgrounds (solid or noisy), when ``rng`` is given."""
+    if rng is None:
+        return vb
+    V = len(vb)
+    d = rng.normal(size=(V, 3))
+    d[:, 2] = np.abs(d[:, 2])
+    vb.light_dir = d / np.linalg.norm(d, axis=1, keepdims=True)
+    vb.ambient = rng.uniform(0.2, 0.5, V)
+    vb.background = rng.uniform(0.0, 1.0, (V, 3))
+    vb.background_noise = np.where(rng.random(V) < 0.5, 0.0, rng.uniform(0.1, 0.6, V))
+    return vb
+
+
+class Renderer:
+    """Meshes of one or more object assets on a device, with face colours and region labels."""
+
+    def __init__(self, assets, device=None):
+        if not assets:
+            raise CordexError("render", "no objects")
+        self.device = wp.get_device(device)
+        self.assets = list(assets)
+        self.meshes, offsets, colors, labels, bounds = [], [0], [], [], []
+        for a in self.assets:
+            if a.vertices is None or len(a.vertices) == 0 or len(a.faces) == 0:
+                raise CordexError(f"object '{a.name}'", "empty mesh: nothing to render")
+            self.meshes.append(wp.Mesh(points=wp.array(a.vertices.astype(np.float32), dtype=wp.vec3, device=self.device),
+                                       indices=wp.array(a.faces.astype(np.int32).reshape(-1), dtype=wp.int32, device=self.device)))
+            c = 0.5 * (a.vertices.min(0) + a.vertices.max(0))
+            bounds.append([*c, float(np.linalg.norm(a.vertices - c, axis=1).max()) * 1.0001 + 1e-6])
+            lab = np.zeros(len(a.faces), np.int32)
+            lab[a.region_mask("functional")] = 1
+            lab[a.region_mask("avoid")] = 2
+            labels.append(lab)
+            colors.append(np.asarray(a.face_colors, np.float32))
+            offsets.append(offsets[-1] + len(a.faces))
+        dev = self.device
+        self.mesh_ids = wp.array(np.array([m.id for m in self.meshes], np.uint64), dtype=wp.uint64, device=dev)
+        self.face_offset = wp.array(np.array(offsets[:-1], np.int32), dtype=wp.int32, device=dev)
+        self.face_color = wp.array(np.concatenate(colors), dtype=wp.vec3, device=dev)
+        self.face_label = wp.array(np.concatenate(labels), dtype=wp.int32, device=dev)
+        self.mesh_bound = wp.array(np.array(bounds, np.float32), dtype=wp.vec4, device=dev)  # bounding spheres
+
+    def render(self, views: ViewBatch, noise: DepthNoise | None = None, seed: int = 0, max_depth: float = 100.0,
+               require_visible: bool = True) -> dict:
+        """Render every view; returns Warp arrays (use ``wp.to_torch`` for zero-copy torch tensors,
+        or ``.numpy()``): depth, depth_clean (noise-free), rgb, normal, mask, instance, obj_coords."""
+        V, H, W = len(views), views.height, views.width
+        dev = self.device
+        inst_mesh, inst_pose, start = [], [], [0]
+        for v, lst in enumerate(views.instances):
+            for o, pose in lst:
+                if not (0 <= int(o) < len(self.assets)):
+                    raise CordexError(f"view {v}", f"object index {o} out of range")
+                pose = np.asarray(pose, np.float64)
+                inst_mesh.append(int(o))
+                inst_pose.append(np.concatenate([pose[:3], wxyz_to_xyzw(pose[3:7] / np.linalg.norm(pose[3:7]))]))
+            start.append(len(inst_mesh))
+        if not inst_mesh:
+            raise CordexError("views", "no object instances to render")
+        cam = np.concatenate([views.cam_pose[:, :3], wxyz_to_xyzw(views.cam_pose[:, 3:7] / np.linalg.norm(views.cam_pose[:, 3:7], axis=1, keepdims=True))], 1)
+        f32 = np.float32
+        arr = lambda x, t: wp.array(np.asarray(x, f32 if t is not wp.int32 else np.int32), dtype=t, device=dev)  # noqa: E731
+        out = {
+            "depth": wp.zeros((V, H, W), dtype=float, device=dev),
+            "rgb": wp.zeros((V, H, W), dtype=wp.vec3, device=dev),
+            "normal": wp.zeros((V, H, W), dtype=wp.vec3, device=dev),
+            "mask": wp.zeros((V, H, W), dtype=wp.int32, device=dev),
+            "instance": wp.zeros((V, H, W), dtype=wp.int32, device=dev),
+            "obj_coords": wp.zeros((V, H, W), dtype=wp.vec3, device=dev),
+        }
+        intr = arr(views.intrinsics, wp.vec4)
+        cam_w = arr(cam, wp.transform)
+        wp.launch(_raycast, dim=(V, H, W), inputs=[
+            self.mesh_ids, self.face_offset, self.face_color, self.face_label, self.mesh_bound, arr(inst_mesh, wp.int32), arr(inst_pose, wp.transform),
+            arr(start, wp.int32), cam_w, intr, arr(views.light_dir, wp.vec3), arr(views.ambient, float), arr(views.background, wp.vec3),
+            arr(views.background_noise, float), int(seed), float(max_depth)],
+            outputs=[out["depth"], out["rgb"], out["normal"], out["mask"], out["instance"], out["obj_coords"]], device=dev)
+        out["depth_clean"] = out["depth"]
+        if noise is not None:
+            noisy = wp.zeros_like(out["depth"])
+            n = noise
+            wp.launch(_depth_noise, dim=(V, H, W), inputs=[intr, n.sigma0, n.sigma_z2, n.baseline, n.subpixel, n.grazing_cos,
+                                                           n.edge_jump, n.edge_drop, n.missing, int(seed) + 1, out["depth"], out["normal"]],
+                      outputs=[noisy], device=dev)
+            out["depth"] = noisy
+        out["_intrinsics"], out["_cam_pose"] = intr, cam_w
+        if require_visible:
+            hits = (out["mask"].numpy() > 0).reshape(V, -1).sum(1)
+            if (hits == 0).any():
+                raise CordexError(f"view {int(np.nonzero(hits == 0)[0][0])}", "no object is in view (every pixel is background)")
+        return out
+
+    def backproject(self, out: dict) -> tuple:
+        """Points (V, H, W, 3) in the camera and world frames from ``out['depth']`` (0 where no depth)."""
+        d = out["depth"]
+        pc = wp.zeros(d.shape, dtype=wp.vec3, device=self.device)
+        pw = wp.zeros(d.shape, dtype=wp.vec3, device=self.device)
+        wp.launch(_backproject, dim=d.shape, inputs=[out["_cam_pose"], out["_intrinsics"], d], outputs=[pc, pw], device=self.device)
+        return pc, pw
+
+    def sample_points(self, out: dict, count: int, seed: int = 0, min_mask: int = 1, frame: str = "camera") -> np.ndarray:
+        """``count`` random valid pixels per view (on device), as points (V, count, 3); NaN where a
+        view has fewer valid pixels than tries found."""
+        pc, pw = self.backproject(out)
+        V = out["depth"].shape[0]
+        idx = wp.zeros((V, count), dtype=wp.int32, device=self.device)
+        wp.launch(_sample_valid, dim=(V, count), inputs=[int(seed), 256, out["depth"], out["mask"], int(min_mask)], outputs=[idx],
+                  device=self.device)
+        i = idx.numpy()
+        pts = (pc if frame == "camera" else pw).numpy().reshape(V, -1, 3)
+        res = np.take_along_axis(pts, np.maximum(i, 0)[..., None], axis=1)
+        res[i < 0] = np.nan
+        return res
+
+
+def project(points_cam: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """Pixel coordinates (..., 2) of camera-frame points (OpenCV convention, pixel centres at +0.5)."""
+    fx, fy, cx, cy = (intrinsics[..., i, None] for i in range(4))
+    return np.stack([points_cam[..., 0] / points_cam[..., 2] * fx + cx, points_cam[..., 1] / points_cam[..., 2] * fy + cy], -1)
+
+
+# ----------------------------------------------------------------------------------- dataset
+@dataclass
+class RenderJob:
+    objects: list  # USD paths
+    views_per_object: int
+    width: int = 256
+    height: int = 256
+    fov_y_deg: float = 45.0
+    mode: str = "sphere"  # "sphere" (views around each object) or "cube" (random poses in a 1 m cube)
+    noise: str = "none"
+    shard_size: int = 64
+    points: int = 4096
+    seed: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def render_dataset(job: RenderJob, out: str, device=None, progress=None) -> dict:
+    """Render ``views_per_object`` views of every object into NumPy shards under ``out``.
+
+    Layout: ``out/manifest.json`` (format "cordex-renders", version, the job, object names and
+    paths, and the list of finished shards) and ``out/shard_NNNNN.npz`` with, for V views:
+    ``depth`` (V, H, W) float32 metres (noisy if noise is on), ``depth_clean``, ``rgb`` (V, H, W, 3)
+    uint8, ``mask`` (V, H, W) uint8 (0 background, 1 object, 2 functional, 3 avoid), ``normal``
+    (V, H, W, 3) float16 camera frame, ``intrinsics`` (V, 4), ``cam_pose`` (V, 7) camera-to-world
+    (pos + wxyz), ``object_index`` (V,), ``object_pose`` (V, 7) object-to-world, ``points``
+    (V, P, 3) float32 camera-frame samples of the object pixels (NaN where missing).
+    Every file is written atomically and a shard enters the manifest only once written, so a
+    killed run resumes where it stopped; views depend only on (seed, view index).
+    """
+    from .scenes.object_usd import read_object_usd
+    from .warp_setup import init_warp
+
+    device = init_warp(device)
+    if job.views_per_object < 1:
+        raise CordexError(f"--views {job.views_per_object}", "must be >= 1")
+    if job.mode not in ("sphere", "cube"):
+        raise CordexError(f"--mode {job.mode}", "choose sphere or cube")
+    noise = DepthNoise.preset(job.noise)
+    assets = [read_object_usd(p) for p in job.objects]
+    os.makedirs(out, exist_ok=True)
+    man_path = os.path.join(out, "manifest.json")
+    cfg = asdict(job)
+    cfg["objects"] = [os.path.abspath(p) for p in job.objects]
+    manifest = {"format": DATASET_FORMAT, "version": DATASET_VERSION, "job": cfg,
+                "objects": [{"name": a.name, "path": os.path.relpath(os.path.abspath(p), os.path.abspath(out))} for a, p in zip(assets, job.objects)],
+                "shards": []}
+    if os.path.exists(man_path):
+        try:
+            old = json.load(open(man_path))
+        except json.JSONDecodeError:
+            raise CordexError(man_path, "corrupt manifest; remove the folder or pick another --out") from None
+        if old.get("job") != cfg:
+            raise CordexError(out, "holds a dataset rendered with other settings; use another --out")
+        manifest["shards"] = [s for s in old.get("shards", []) if os.path.exists(os.path.join(out, s["file"]))]
+    done = {s["file"] for s in manifest["shards"]}
+    renderer = Renderer(assets, device)
+    total = len(assets) * job.views_per_object
+    n_shards = (total + job.shard_size - 1) // job.shard_size
+    t_render, rendered = 0.0, 0
+    for s in range(n_shards):
+        name = f"shard_{s:05d}.npz"
+        if name in done:
+            continue
+        v0, v1 = s * job.shard_size, min(total, (s + 1) * job.shard_size)
+        views = _job_views(job, assets, v0, v1)
+        t = time.perf_counter()
+        res = renderer.render(views, noise, seed=job.seed * 1000003 + s)
+        pts = renderer.sample_points(res, job.points, seed=job.seed + s)
+        wp.synchronize_device(renderer.device)
+        t_render += time.perf_counter() - t
+        rendered += v1 - v0
+        arrays = {
+            "depth": res["depth"].numpy().astype(np.float32), "depth_clean": res["depth_clean"].numpy().astype(np.float32),
+            "rgb": np.clip(res["rgb"].numpy() * 255 + 0.5, 0, 255).astype(np.uint8), "mask": res["mask"].numpy().astype(np.uint8),
+            "normal": res["normal"].numpy().astype(np.float16), "intrinsics": views.intrinsics.astype(np.float64),
+            "cam_pose": views.cam_pose.astype(np.float64), "object_index": np.array([i[0][0] for i in views.instances], np.int32),
+            "object_pose": np.array([i[0][1] for i in views.instances], np.float64), "points": pts.astype(np.float32),
+        }
+        tmp = os.path.join(out, f".{name}.tmp{os.getpid()}.npz")
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, os.path.join(out, name))
+        manifest["shards"].append({"file": name, "first_view": v0, "views": v1 - v0})
+        manifest["shards"].sort(key=lambda x: x["first_view"])
+        from .hands.formats import write_text_atomic
+
+        write_text_atomic(man_path, json.dumps(manifest, indent=1))
+        if progress:
+            progress(s + 1, n_shards, (v1 - v0) / max(time.perf_counter() - t, 1e-9))
+    if not os.path.exists(man_path):
+        from .hands.formats import write_text_atomic
+
+        write_text_atomic(man_path, json.dumps(manifest, indent=1))
+    return {"views": total, "rendered": rendered, "kept": total - rendered, "out": out, "shards": n_shards,
+            "images_per_s": round(rendered / t_render, 2) if t_render > 0 else None, "device": str(device),
+            "noise": job.noise, "mode": job.mode}
+
+
+def _job_views(job: RenderJob, assets, v0: int, v1: int) -> ViewBatch:
+    """Views v0..v1 of the job; each depends only on (seed, view index)."""
+    parts = []
+    for v in range(v0, v1):
+        o, j = divmod(v, job.views_per_object)
+        rng = np.random.default_rng([job.seed, v])
+        if job.mode == "sphere":
+            r = 2.2 * float(np.linalg.norm(assets[o].vertices, axis=1).max()) / np.tan(np.deg2rad(job.fov_y_deg) / 2) / 2
+            eye = fibonacci_sphere(job.views_per_object)[j] * max(r, 0.15)
+            vb = ViewBatch(job.width, job.height, intrinsics_from_fov(job.width, job.height, job.fov_y_deg)[None],
+                           look_at(eye, np.zeros(3))[None], [[(o, np.array([0, 0, 0, 1.0, 0, 0, 0]))]])
+            parts.append(_lit(vb, rng))
+        else:
+            parts.append(cube_views([o], 1, rng, job.width, job.height, job.fov_y_deg))
+    return ViewBatch(job.width, job.height, np.concatenate([p.intrinsics for p in parts]), np.concatenate([p.cam_pose for p in parts]),
+                     [p.instances[0] for p in parts], np.concatenate([p.light_dir for p in parts]),
+                     np.concatenate([p.ambient for p in parts]), np.concatenate([p.background for p in parts]),
+                     np.concatenate([p.background_noise for p in parts]))
+
+
+__all__ = ["DepthNoise", "Renderer", "RenderJob", "ViewBatch", "cube_views", "fibonacci_sphere", "intrinsics_from_fov",
+           "look_at", "project", "render_dataset", "sphere_views"]
