@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import CordexError
+from .errors import CordexError, read_versioned_json
 from .hands.model import FINGERS
 
 FORMAT, VERSION = "cordex-contacts", 1
@@ -85,15 +85,7 @@ class ContactSet:
 
     @staticmethod
     def load(path: str) -> "ContactSet":
-        try:
-            with open(path) as f:
-                d = json.load(f)
-        except (OSError, json.JSONDecodeError) as e:
-            raise CordexError(path, f"cannot read contacts file: {e}") from None
-        if not isinstance(d, dict) or d.get("format") != FORMAT:
-            raise CordexError(path, f"not a contacts file (need \"format\": \"{FORMAT}\")")
-        if int(d.get("version", 0)) > VERSION:
-            raise CordexError(path, f"contacts version {d.get('version')} is newer than this cordex ({VERSION})")
+        d = read_versioned_json(path, FORMAT, VERSION, "contacts file")
         fingers = {}
         for f, cands in (d.get("fingers") or {}).items():
             try:

@@ -27,11 +27,10 @@ its origin to the tip), at the radius of the link's collision shape (or ``radius
 
 from __future__ import annotations
 
-import json
 
 import numpy as np
 
-from ..errors import CordexError
+from ..errors import CordexError, read_versioned_json
 from ..transforms import Pose
 from .annotate import capsule_contacts, capsule_spheres
 from .model import FINGERS, SEGMENTS, Geom, HandModel, Joint, Link, PointSet
@@ -41,15 +40,7 @@ VERSION = 1
 
 
 def load_annotations(path: str) -> dict:
-    try:
-        with open(path) as f:
-            ann = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise CordexError(path, f"cannot read annotation file: {e}") from None
-    if not isinstance(ann, dict) or ann.get("format") != FORMAT:
-        raise CordexError(path, f"not a cordex hand annotation file (need \"format\": \"{FORMAT}\")")
-    if int(ann.get("version", 0)) > VERSION:
-        raise CordexError(path, f"annotation version {ann.get('version')} is newer than this cordex ({VERSION})")
+    ann = read_versioned_json(path, FORMAT, VERSION, "cordex hand annotation file")
     if not isinstance(ann.get("fingers"), dict) or not ann["fingers"]:
         raise CordexError(path, "annotation file needs a non-empty \"fingers\" table")
     ann["_path"] = path
