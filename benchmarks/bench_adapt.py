@@ -73,6 +73,16 @@ def bench_hand(hand_name, args, device):
         _sync(device)
         times.append(time.perf_counter() - t)
     warp_ms = statistics.median(times) * 1e3
+    profile = []
+    if is_cuda:  # per-kernel GPU times of one energy + gradient
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+        warp_eval()
+        wp.synchronize_device(device)
+        results = wp.timing_end()
+        agg = {}
+        for r in results:
+            agg[r.name] = agg.get(r.name, 0.0) + r.elapsed
+        profile = sorted(agg.items(), key=lambda kv: -kv[1])[:8]
     w_terms = d.terms.numpy()
     w_gq = d.fk.q.grad.numpy()
 
@@ -122,12 +132,15 @@ def bench_hand(hand_name, args, device):
     res = ad.run(n)
     _sync(device)
     run_s = time.perf_counter() - t
+    opt_s = ad.timings["optimise_s"]
     cd = np.nanmax(res["contact_distance"], axis=1) * 1000
     return {
         "hand": hand_name, "dof": hand.dof, "grasps": n, "samples": args.samples, "torch_grasps_timed": nt,
         "warp_ms": warp_ms, "torch_ms": torch_ms, "speedup": torch_ms / warp_ms,
         "term_rel_err": term_err, "grad_rel_err": grad_err,
-        "iterations": args.iterations, "adapt_s": run_s, "grasps_per_s": n / run_s,
+        "iterations": args.iterations, "adapt_s": run_s, "grasps_per_s": n / run_s, "optimise_s": opt_s,
+        "optimised_grasps_per_s": n / opt_s, "ms_per_iteration": opt_s / args.iterations * 1e3, "timings": ad.timings,
+        "kernel_profile_ms": profile,
         "median_contact_mm": float(np.nanmedian(cd)), "median_penetration_mm": float(np.median(res["penetration"]) * 1000),
         "energy_initial": float(np.median(res["energy_initial"])), "energy_final": float(np.median(res["energy"])),
     }
@@ -163,11 +176,14 @@ def main():
             "device_alias": str(device), "date": time.strftime("%Y-%m-%d"), "commit": commit, "host": platform.node(), "rows": rows}
     print(f"\ndevice {info['device']} ({device}), {args.grasps} grasps, {args.samples} samples, commit {commit}")
     print(f"{'hand':8s} {'warp e+g ms':>12s} {'torch e+g ms':>13s} {'speedup':>8s} {'term err':>9s} {'grad err':>9s} "
-          f"{'iters':>6s} {'adapt s':>8s} {'grasps/s':>9s} {'contact mm':>10s} {'pen mm':>7s}")
+          f"{'iters':>6s} {'opt s':>7s} {'ms/it':>6s} {'opt grasps/s':>12s} {'total s':>8s} {'contact mm':>10s} {'pen mm':>7s}")
     for r in rows:
         print(f"{r['hand']:8s} {r['warp_ms']:12.3f} {r['torch_ms']:13.1f} {r['speedup']:7.1f}x {r['term_rel_err']:9.1e} "
-              f"{r['grad_rel_err']:9.1e} {r['iterations']:6d} {r['adapt_s']:8.2f} {r['grasps_per_s']:9.0f} "
-              f"{r['median_contact_mm']:10.2f} {r['median_penetration_mm']:7.2f}")
+              f"{r['grad_rel_err']:9.1e} {r['iterations']:6d} {r['optimise_s']:7.2f} {r['ms_per_iteration']:6.2f} "
+              f"{r['optimised_grasps_per_s']:12.0f} {r['adapt_s']:8.2f} {r['median_contact_mm']:10.2f} {r['median_penetration_mm']:7.2f}")
+    for r in rows:
+        if r["kernel_profile_ms"]:
+            print(f"{r['hand']} energy+gradient kernels (ms): " + ", ".join(f"{k[:48]} {v:.2f}" for k, v in r["kernel_profile_ms"]))
     if args.out:
         with open(args.out, "w") as f:
             json.dump(info, f, indent=1)

@@ -15,6 +15,7 @@ on the CPU.
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,7 +25,7 @@ from .errors import CordexError
 from .geometry import ObjectBatch
 from .hands.model import SEGMENTS
 from .kernels.fk import HandArrays, full_joint_q
-from .kernels.losses import TERMS, EnergyData, EnergyModel, energy_and_gradient, energy_data, grasp_energy
+from .kernels.losses import TERMS, EnergyData, EnergyModel, energy_and_gradient, energy_data, grasp_energy, grasp_metrics
 from .kernels.optimize import _accept, _resample, _step_q, _step_quat, _step_vec3, _tick
 from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_between, xyzw_to_wxyz
 
@@ -206,7 +207,10 @@ class Adapter:
         cfg = self.cfg
         if iterations is not None:
             cfg.iterations = int(iterations)
+        self.timings = {}
+        t_init = time.perf_counter()
         obj, rp, rq, q, hs, osel = self.initial_grasps(per_object)
+        self.timings["init_s"] = time.perf_counter() - t_init
         n = len(obj)
         dev, m = self.device, self.model
         d = energy_data(m, obj, rp, rq, q, hs, osel)
@@ -244,6 +248,7 @@ class Adapter:
 
         energy_and_grad()
         e0 = d.total.numpy().copy()
+        t_opt = time.perf_counter()
         use_graph = (self.device.is_cuda if capture is None else capture) and cfg.iterations > 1
         if use_graph:
             iteration()  # warm up (module loads) outside the capture
@@ -258,77 +263,31 @@ class Adapter:
         grasp_energy(m, d)
         full_joint_q(m.hand, d.fk)
         wp.synchronize_device(dev)
+        self.timings["optimise_s"] = time.perf_counter() - t_opt
         return self._results(d, obj, e0, accepted.numpy())
 
     # ------------------------------------------------------------------ metrics
     def _results(self, d: EnergyData, obj, e0, accepted) -> dict:
         h = self.hand
-        rp, rq, q = d.fk.root_pos.numpy(), xyzw_to_wxyz(d.fk.root_quat.numpy()), d.fk.q.numpy()
-        pts = d.fk.point_pos.numpy()
-        hs, osel = d.hand_sel.numpy(), d.obj_sel.numpy()
-        pos_c = self.cand_host[0]
-        n, F = hs.shape
-        contact = np.full((n, F), np.nan)
-        surface = np.full((n, F), np.nan)
-        import trimesh
-
-        meshes = [a.trimesh() for a in self.assets]
-        hp = pts[np.arange(n)[:, None], hs]  # (N, F, 3)
-        for o, mesh in enumerate(meshes):
-            sel = obj == o
-            if not sel.any():
-                continue
-            _, dist, _ = trimesh.proximity.closest_point(mesh, hp[sel].reshape(-1, 3))
-            surface[sel] = dist.reshape(-1, F)
+        t = time.perf_counter()
+        met = grasp_metrics(self.model, d)
+        pen, surface, target = (met[k].numpy().astype(np.float64) for k in ("penetration", "surface", "target"))
+        self.timings["metrics_s"] = time.perf_counter() - t
+        osel = d.obj_sel.numpy()
+        surface[surface < 0] = np.nan
         has = osel >= 0
-        tgt = pos_c[obj[:, None], np.arange(F)[None], np.maximum(osel, 0)]
-        contact[has] = surface[has]
-        target = np.full((n, F), np.nan)
-        target[has] = np.linalg.norm(hp - tgt, axis=-1)[has]
-        pen = self.penetration_depth(d, obj, meshes)
+        contact = np.where(has, surface, np.nan)
+        target = np.where(has, target, np.nan)
+        q = d.fk.q.numpy()
         return {
-            "root_pos": rp.astype(np.float64), "root_quat": rq.astype(np.float64), "q": q.astype(np.float64),
-            "q_full": d.fk.q_full.numpy().astype(np.float64), "object_index": obj.astype(np.int32),
-            "hand_point": hs.astype(np.int32), "object_candidate": osel.astype(np.int32),
+            "root_pos": d.fk.root_pos.numpy().astype(np.float64), "root_quat": xyzw_to_wxyz(d.fk.root_quat.numpy()).astype(np.float64),
+            "q": q.astype(np.float64), "q_full": d.fk.q_full.numpy().astype(np.float64), "object_index": obj.astype(np.int32),
+            "hand_point": d.hand_sel.numpy().astype(np.int32), "object_candidate": osel.astype(np.int32),
             "terms": d.terms.numpy().astype(np.float64), "energy": d.total.numpy().astype(np.float64),
             "energy_initial": e0.astype(np.float64), "contact_distance": contact, "target_distance": target,
-            "surface_distance": surface,
-            "penetration": pen, "accepted_steps": accepted.astype(np.int32),
+            "surface_distance": surface, "penetration": pen, "accepted_steps": accepted.astype(np.int32),
             "joint_violation": np.maximum(np.maximum(q - h.upper, h.lower - q), 0).max(1),
         }
-
-    def penetration_depth(self, d: EnergyData, obj, meshes) -> np.ndarray:
-        """Deepest interpenetration per grasp (metres): object samples in hand primitives and hand
-        keypoint spheres in the object, measured on the host with trimesh (an independent check)."""
-        h = self.hand
-        lp = d.fk.link_pose.numpy()
-        samples = self.objects.samples.numpy()
-        pts = d.fk.point_pos.numpy()[:, h.point_slices["sphere"]]
-        rad = h.spheres.radius
-        out = np.zeros(len(obj))
-        for i in range(len(obj)):
-            s = samples[obj[i]]
-            best = 0.0
-            for g in h.geoms:
-                X = lp[i, g.link]
-                R = quat_to_mat(np.array([X[6], X[3], X[4], X[5]])) @ g.pose.R
-                p = quat_to_mat(np.array([X[6], X[3], X[4], X[5]])) @ g.pose.p + X[:3]
-                loc = (s - p) @ R
-                if g.kind == "capsule":
-                    z = np.clip(loc[:, 2], -g.size[1], g.size[1])
-                    dep = g.size[0] - np.linalg.norm(loc - np.stack([0 * z, 0 * z, z], 1), axis=1)
-                elif g.kind == "box":
-                    dep = np.min(np.asarray(g.size) - np.abs(loc), axis=1)
-                elif g.kind == "sphere":
-                    dep = g.size[0] - np.linalg.norm(loc, axis=1)
-                else:
-                    dep = np.minimum(g.size[0] - np.linalg.norm(loc[:, :2], axis=1), g.size[1] - np.abs(loc[:, 2]))
-                best = max(best, float(dep.max()))
-            sd = -meshes[obj[i]].nearest.signed_distance(pts[i])  # trimesh: positive inside
-            inside = rad - sd
-            best = max(best, float(inside.max(initial=0.0)))
-            out[i] = best
-        return out
 
 
 def _kabsch(src: np.ndarray, dst: np.ndarray):

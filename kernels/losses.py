@@ -338,3 +338,92 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
         wp.launch(_self_penetration_terms, dim=(n, m.pairs.shape[0]), inputs=[m.pairs, m.hand.point_radius, d.fk.point_pos],
                   outputs=[d.terms], device=dev)
     wp.launch(_total, dim=n, inputs=[m.weights, d.terms], outputs=[d.total], device=dev)
+
+
+# ----------------------------------------------------------------------------------- metrics
+@wp.kernel
+def _max_object_in_hand(
+    # Model:
+    geom_link: wp.array(dtype=wp.int32),
+    geom_kind: wp.array(dtype=wp.int32),
+    geom_pose: wp.array(dtype=wp.transform),
+    geom_size: wp.array(dtype=wp.vec3),
+    num_geoms: int,
+    samples: wp.array2d(dtype=wp.vec3),
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    link_pose: wp.array2d(dtype=wp.transform),
+    # Data out:
+    depth_max: wp.array(dtype=float),
+):
+    n, s = wp.tid()
+    x = samples[grasp_object[n], s]
+    for g in range(num_geoms):
+        X = wp.transform_multiply(link_pose[n, geom_link[g]], geom_pose[g])
+        depth = primitive_depth(geom_kind[g], geom_size[g], wp.transform_point(wp.transform_inverse(X), x))
+        if depth > 0.0:
+            wp.atomic_max(depth_max, n, depth)
+
+
+@wp.kernel
+def _max_hand_in_object(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),
+    sphere_start: int,
+    point_radius: wp.array(dtype=float),
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    point_pos: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    depth_max: wp.array(dtype=float),
+):
+    n, i = wp.tid()
+    p = sphere_start + i
+    depth = point_radius[p] - signed_distance(mesh_ids[grasp_object[n]], point_pos[n, p])
+    if depth > 0.0:
+        wp.atomic_max(depth_max, n, depth)
+
+
+@wp.kernel
+def _finger_distances(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),
+    cand_pos: wp.array3d(dtype=wp.vec3),
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    hand_sel: wp.array2d(dtype=wp.int32),
+    obj_sel: wp.array2d(dtype=wp.int32),
+    point_pos: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    surface: wp.array2d(dtype=float),
+    target: wp.array2d(dtype=float),
+):
+    n, f = wp.tid()
+    o = grasp_object[n]
+    h = point_pos[n, hand_sel[n, f]]
+    q = wp.mesh_query_point_no_sign(mesh_ids[o], h, MAX_QUERY)
+    d = float(-1.0)
+    if q.result:
+        d = wp.length(h - wp.mesh_eval_position(mesh_ids[o], q.face, q.u, q.v))
+    surface[n, f] = d
+    k = obj_sel[n, f]
+    target[n, f] = -1.0
+    if k >= 0:
+        target[n, f] = wp.length(h - cand_pos[o, f, k])
+
+
+def grasp_metrics(m: EnergyModel, d: EnergyData) -> dict:
+    """Per grasp, after :func:`grasp_energy`: deepest interpenetration (both ways), and per finger
+    the distance of its resolved hand point to the surface and to its target (-1 where none)."""
+    n, dev, o = d.fk.num_grasps, m.hand.device, m.objects
+    pen = wp.zeros(n, dtype=float, device=dev)
+    wp.launch(_max_object_in_hand, dim=(n, o.num_samples), inputs=[m.geom_link, m.geom_kind, m.geom_pose, m.geom_size,
+              m.geom_link.shape[0], o.samples, d.grasp_object, d.fk.link_pose], outputs=[pen], device=dev)
+    if m.num_spheres:
+        wp.launch(_max_hand_in_object, dim=(n, m.num_spheres), inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius,
+                  d.grasp_object, d.fk.point_pos], outputs=[pen], device=dev)
+    surface = wp.zeros((n, m.num_fingers), dtype=float, device=dev)
+    target = wp.zeros((n, m.num_fingers), dtype=float, device=dev)
+    wp.launch(_finger_distances, dim=(n, m.num_fingers), inputs=[o.mesh_ids, m.cand_pos, d.grasp_object, d.hand_sel, d.obj_sel,
+              d.fk.point_pos], outputs=[surface, target], device=dev)
+    return {"penetration": pen, "surface": surface, "target": target}
