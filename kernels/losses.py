@@ -149,16 +149,20 @@ def _object_in_hand_terms(
     # Data in:
     grasp_object: wp.array(dtype=wp.int32),
     link_pose: wp.array2d(dtype=wp.transform),
+    link_pose_detached: wp.array2d(dtype=wp.transform),
     # Data out:
     terms: wp.array2d(dtype=float),
 ):
     n, s = wp.tid()
     x = samples[grasp_object[n], s]
     for g in range(num_geoms):
-        X = wp.transform_multiply(link_pose[n, geom_link[g]], geom_pose[g])
-        local = wp.transform_point(wp.transform_inverse(X), x)
-        depth = primitive_depth(geom_kind[g], geom_size[g], local)
-        if depth > 0.0:
+        # test on the detached copy (no adjoint), read the differentiable pose only for
+        # penetrating pairs: the backward pass then accumulates into link_pose.grad only where
+        # the term is non-zero, instead of once per (sample, primitive) from every thread
+        Xd = wp.transform_multiply(link_pose_detached[n, geom_link[g]], geom_pose[g])
+        if primitive_depth(geom_kind[g], geom_size[g], wp.transform_point(wp.transform_inverse(Xd), x)) > 0.0:
+            X = wp.transform_multiply(link_pose[n, geom_link[g]], geom_pose[g])
+            depth = primitive_depth(geom_kind[g], geom_size[g], wp.transform_point(wp.transform_inverse(X), x))
             wp.atomic_add(terms, n, T_PEN, depth)
 
 
@@ -188,16 +192,32 @@ def _self_penetration_terms(
     point_radius: wp.array(dtype=float),
     # Data in:
     point_pos: wp.array2d(dtype=wp.vec3),
+    point_pos_detached: wp.array2d(dtype=wp.vec3),
     # Data out:
     terms: wp.array2d(dtype=float),
 ):
     n, k = wp.tid()
     a = pairs[k][0]
     b = pairs[k][1]
-    diff = point_pos[n, a] - point_pos[n, b]
-    v = point_radius[a] + point_radius[b] - wp.sqrt(wp.dot(diff, diff) + 1.0e-12)
-    if v > 0.0:
-        wp.atomic_add(terms, n, T_SPEN, v)
+    r = point_radius[a] + point_radius[b]
+    dd = point_pos_detached[n, a] - point_pos_detached[n, b]
+    if wp.dot(dd, dd) < r * r:  # only overlapping pairs touch the differentiable points
+        diff = point_pos[n, a] - point_pos[n, b]
+        v = r - wp.sqrt(wp.dot(diff, diff) + 1.0e-12)
+        if v > 0.0:
+            wp.atomic_add(terms, n, T_SPEN, v)
+
+
+@wp.kernel
+def _detach_transforms(src: wp.array2d(dtype=wp.transform), dst: wp.array2d(dtype=wp.transform)):
+    i, j = wp.tid()
+    dst[i, j] = src[i, j]
+
+
+@wp.kernel
+def _detach_vec3(src: wp.array2d(dtype=wp.vec3), dst: wp.array2d(dtype=wp.vec3)):
+    i, j = wp.tid()
+    dst[i, j] = src[i, j]
 
 
 @wp.kernel
@@ -275,6 +295,8 @@ class EnergyData:
     obj_sel: wp.array  # (N, F) object candidate index, -1 for a finger without a target
     terms: wp.array  # (N, len(TERMS))
     total: wp.array  # (N,)
+    link_pose_detached: wp.array  # (N, L) copies without gradient, for cheap inside/outside tests
+    point_pos_detached: wp.array  # (N, P)
 
     @staticmethod
     def zeros(m: EnergyModel, n: int, requires_grad: bool = True) -> "EnergyData":
@@ -286,6 +308,8 @@ class EnergyData:
             obj_sel=wp.full((n, m.num_fingers), -1, dtype=wp.int32, device=dev),
             terms=wp.zeros((n, len(TERMS)), dtype=float, device=dev, requires_grad=requires_grad),
             total=wp.zeros(n, dtype=float, device=dev, requires_grad=requires_grad),
+            link_pose_detached=wp.zeros((n, m.hand.num_links), dtype=wp.transform, device=dev),
+            point_pos_detached=wp.zeros((n, m.hand.num_points), dtype=wp.vec3, device=dev),
         )
 
 
@@ -321,6 +345,8 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
     n, dev, o = d.fk.num_grasps, m.hand.device, m.objects
     d.terms.zero_()
     forward_kinematics(m.hand, d.fk)
+    wp.launch(_detach_transforms, dim=d.fk.link_pose.shape, inputs=[d.fk.link_pose], outputs=[d.link_pose_detached], device=dev)
+    wp.launch(_detach_vec3, dim=d.fk.point_pos.shape, inputs=[d.fk.point_pos], outputs=[d.point_pos_detached], device=dev)
     wp.launch(_contact_terms, dim=(n, m.num_fingers),
               inputs=[o.mesh_ids, m.cand_pos, m.cand_normal, m.alpha, d.grasp_object, d.hand_sel, d.obj_sel,
                       d.fk.point_pos, d.fk.point_normal], outputs=[d.terms], device=dev)
@@ -330,13 +356,13 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
     wp.launch(_joint_terms, dim=(n, m.hand.dof), inputs=[m.lower, m.upper, d.fk.q], outputs=[d.terms], device=dev)
     wp.launch(_object_in_hand_terms, dim=(n, o.num_samples),
               inputs=[m.geom_link, m.geom_kind, m.geom_pose, m.geom_size, m.geom_link.shape[0], o.samples,
-                      d.grasp_object, d.fk.link_pose], outputs=[d.terms], device=dev)
+                      d.grasp_object, d.fk.link_pose, d.link_pose_detached], outputs=[d.terms], device=dev)
     if m.num_spheres:
         wp.launch(_hand_in_object_terms, dim=(n, m.num_spheres),
                   inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, d.fk.point_pos], outputs=[d.terms], device=dev)
     if m.pairs.shape[0]:
-        wp.launch(_self_penetration_terms, dim=(n, m.pairs.shape[0]), inputs=[m.pairs, m.hand.point_radius, d.fk.point_pos],
-                  outputs=[d.terms], device=dev)
+        wp.launch(_self_penetration_terms, dim=(n, m.pairs.shape[0]),
+                  inputs=[m.pairs, m.hand.point_radius, d.fk.point_pos, d.point_pos_detached], outputs=[d.terms], device=dev)
     wp.launch(_total, dim=n, inputs=[m.weights, d.terms], outputs=[d.total], device=dev)
 
 
