@@ -76,6 +76,13 @@ def primitive_depth(kind: int, size: wp.vec3, x: wp.vec3):
     return depth
 
 
+@wp.func
+def geom_point_depth(link_X: wp.transform, geom_X: wp.transform, kind: int, size: wp.vec3, x: wp.vec3):
+    """Penetration depth of world point ``x`` in a primitive at ``link_X * geom_X``."""
+    X = wp.transform_multiply(link_X, geom_X)
+    return primitive_depth(kind, size, wp.transform_point(wp.transform_inverse(X), x))
+
+
 @wp.kernel
 def _contact_terms(
     # Model:
@@ -159,10 +166,8 @@ def _object_in_hand_terms(
         # test on the detached copy (no adjoint), read the differentiable pose only for
         # penetrating pairs: the backward pass then accumulates into link_pose.grad only where
         # the term is non-zero, instead of once per (sample, primitive) from every thread
-        Xd = wp.transform_multiply(link_pose_detached[n, geom_link[g]], geom_pose[g])
-        if primitive_depth(geom_kind[g], geom_size[g], wp.transform_point(wp.transform_inverse(Xd), x)) > 0.0:
-            X = wp.transform_multiply(link_pose[n, geom_link[g]], geom_pose[g])
-            depth = primitive_depth(geom_kind[g], geom_size[g], wp.transform_point(wp.transform_inverse(X), x))
+        if geom_point_depth(link_pose_detached[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x) > 0.0:
+            depth = geom_point_depth(link_pose[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x)
             wp.atomic_add(terms, n, T_PEN, depth)
 
 
@@ -385,8 +390,7 @@ def _max_object_in_hand(
     n, s = wp.tid()
     x = samples[grasp_object[n], s]
     for g in range(num_geoms):
-        X = wp.transform_multiply(link_pose[n, geom_link[g]], geom_pose[g])
-        depth = primitive_depth(geom_kind[g], geom_size[g], wp.transform_point(wp.transform_inverse(X), x))
+        depth = geom_point_depth(link_pose[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x)
         if depth > 0.0:
             wp.atomic_max(depth_max, n, depth)
 
