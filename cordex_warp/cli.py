@@ -12,6 +12,7 @@ import sys
 import time
 
 import click
+import numpy as np
 
 from . import __version__
 from .errors import CordexError
@@ -60,6 +61,8 @@ def main():
       contacts  candidate contacts per fingertip (from labelled regions, for now)
       adapt     batched grasp optimisation in Warp kernels
       render    RGB-D datasets by Warp ray casting
+      export-usd  a grasp as a portable USD scene
+      view      meshcat viewer (live, or a static --html page)
       run       the main job on a built-in default
     """
 
@@ -337,6 +340,99 @@ def render_cmd(objects, views, mode, width, height, fov, noise, points, shard_si
     s = render_dataset(job, out, device=device, progress=progress)
     _emit(as_json, s, f"{s['views']} views of {len(paths)} objects in {out} ({s['rendered']} rendered, {s['kept']} kept; "
                       f"{s['images_per_s']} images/s on {s['device']})")
+
+
+# ----------------------------------------------------------------------------------- scenes, viewer
+@main.command("export-usd")
+@click.option("--hand", required=True, help="Built-in hand name (its USD is written beside the scene) or a hand USD file.")
+@click.option("--object", "object_usd", required=True, help="Object USD file.")
+@click.option("--grasps", required=True, help="Grasp set (.npz) from `cordex adapt`.")
+@click.option("--index", "index", type=int, default=None, help="Grasp to export (default 0).")
+@click.option("--all", "all_", is_flag=True, help="Export every grasp; --out is then a folder.")
+@click.option("--contacts", default=None, help="Contacts file: candidates added as markers.")
+@click.option("--no-camera", is_flag=True)
+@click.option("--out", required=True, help="Scene .usda (or a folder with --all).")
+@json_option
+def export_usd_cmd(hand, object_usd, grasps, index, all_, contacts, no_camera, out, as_json):
+    """Export grasps as USD scenes that reference the hand and object assets by relative paths."""
+    from .contacts import ContactSet
+    from .grasps import load_grasps
+    from .hands import export_hand, load_hand
+    from .scenes.grasp_scene import write_grasp_scene
+    from .scenes.object_usd import read_object_usd
+
+    h = load_hand(hand)
+    asset = read_object_usd(object_usd)
+    meta, arr = load_grasps(grasps)
+    if meta.get("hand") != h.name:
+        raise CordexError(grasps, f"grasps are for hand '{meta.get('hand')}', not '{h.name}'")
+    if arr["q"].shape[1] != h.dof:
+        raise CordexError(grasps, f"grasps have {arr['q'].shape[1]} joints, hand '{h.name}' has {h.dof}")
+    names = [o["name"] for o in meta["objects"]]
+    if asset.name not in names:
+        raise CordexError(grasps, f"holds no grasps of object '{asset.name}' (objects: {', '.join(names)})")
+    mine = np.nonzero(arr["object_index"] == names.index(asset.name))[0]
+    if all_:
+        picks = mine
+    else:
+        i = 0 if index is None else index
+        if not (0 <= i < len(arr["q"])) or i not in mine:
+            raise CordexError(f"--index {i}", f"not a grasp of '{asset.name}' (valid: {mine.min()}..{mine.max()})")
+        picks = np.array([i])
+    folder = out if all_ else os.path.dirname(os.path.abspath(out))
+    hand_usd = hand
+    if not os.path.isfile(hand):
+        hand_usd = os.path.join(folder, f"{h.name}.usda")
+        if not os.path.exists(hand_usd):
+            export_hand(h, "usd", hand_usd)
+    markers = None
+    if contacts:
+        cs = ContactSet.load(contacts)
+        markers = {f"candidates_{f}": (c["position"], (0.95, 0.6, 0.1)) for f, c in cs.fingers.items()}
+    written = []
+    for i in picks:
+        path = os.path.join(out, f"grasp_{i:04d}.usda") if all_ else out
+        pts = np.asarray(h.points_numpy(arr["root_pos"][i][None], arr["root_quat"][i][None], arr["q"][i][None])[0][0])
+        mk = dict(markers or {})
+        mk["hand_contacts"] = (pts[arr["hand_point"][i]], (0.1, 0.4, 0.95))
+        write_grasp_scene(path, h, hand_usd, object_usd, arr["root_pos"][i], arr["root_quat"][i], arr["q"][i], mk,
+                          camera=not no_camera, grasp_index=int(i))
+        written.append(path)
+    _emit(as_json, {"written": written, "hand_usd": hand_usd}, f"wrote {len(written)} scene(s): " + ", ".join(written[:3])
+          + (" ..." if len(written) > 3 else ""))
+
+
+@main.command("view")
+@click.argument("target")
+@click.option("--grasps", default=None, help="Grasp set to show on an object.")
+@click.option("--contacts", default=None, help="Contacts file: candidates with their confidences.")
+@click.option("--results", default=None, help="Verification results (.npz with 'success'): colours the grasps.")
+@click.option("--recording", default=None, help="A recording (.npz: link_pose (T, L, 7), object_pose) to play back.")
+@click.option("--index", "indices", type=int, multiple=True, help="Only these grasps (repeatable).")
+@click.option("--hand", default=None, help="Hand, where the file does not say.")
+@click.option("--html", default=None, help="Write a self-contained static page instead of starting a server.")
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address the meshcat server binds to.")
+@click.option("--port", type=int, default=None)
+@json_option
+def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, host, port, as_json):
+    """Show an object, a grasp set, a grasp scene or a recording in meshcat (browser).
+
+    TARGET is an object or scene USD, a grasp set (.npz) or a recording (.npz).
+    """
+    from .viewer import build_view
+
+    view = build_view(target, grasps, contacts, results, recording, list(indices) or None, hand)
+    if html:
+        view.write_html(html)
+        _emit(as_json, {"html": html, "commands": len(view.commands)}, f"wrote {html}")
+        return
+    vis, url = view.show_live(host, port)
+    _emit(as_json, {"url": url, "commands": len(view.commands)}, f"meshcat viewer at {url} (Ctrl-C to quit)")
+    try:
+        while True:
+            time.sleep(1)
+    except KeyboardInterrupt:
+        pass
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -37,6 +37,32 @@ def new_stage():
     return stage
 
 
+def new_stage_at(path: str):
+    """A stage created on disk beside ``path`` (a temporary name), so that relative references
+    resolve while authoring; finish it with :func:`commit_stage`."""
+    _, _, Usd, UsdGeom, UsdPhysics, _ = _pxr()
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    base, ext = os.path.splitext(os.path.basename(path))
+    if ext not in (".usd", ".usda", ".usdc"):
+        raise CordexError(path, "USD output must end in .usd, .usda or .usdc")
+    tmp = os.path.join(folder, f".{base}.tmp{os.getpid()}{ext}")
+    stage = Usd.Stage.CreateNew(tmp)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    UsdPhysics.SetStageKilogramsPerUnit(stage, 1.0)
+    return stage, tmp
+
+
+def commit_stage(stage, tmp: str, path: str):
+    try:
+        stage.GetRootLayer().Save()
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
 def save_stage(stage, path: str):
     """Write ``stage`` to ``path`` atomically (a temporary file in the same folder, then rename)."""
     path = os.fspath(path)

@@ -1,0 +1,332 @@
+"""Looking at what the framework made, in a browser, through meshcat.
+
+:class:`SceneView` collects meshcat drawing commands: the object (functional regions green,
+avoidance regions red, the rest in its own colours), the hand posed at one or many grasps (one
+scene-tree node per grasp, ``/grasps/NNNN``, so the viewer's tree steps through them; coloured by
+a per-grasp result when one is given), contact candidates (marker size by confidence), and the
+playback of a recording (object and link poses over time) as a meshcat animation.
+
+``show_live`` sends them to a meshcat server bound to 127.0.0.1 (unless another host is asked
+for) and returns its URL; ``write_html`` writes a self-contained static page (meshcat's viewer
+script inlined, commands embedded, no server and no network).
+"""
+
+from __future__ import annotations
+
+import base64
+import os
+
+import numpy as np
+
+from .errors import CordexError
+from .transforms import quat_to_mat
+
+FUNCTIONAL_RGB, AVOID_RGB = (0.15, 0.8, 0.25), (0.9, 0.15, 0.15)
+OK_RGB, FAIL_RGB, HAND_RGB = (0.3, 0.75, 0.35), (0.85, 0.3, 0.3), (0.72, 0.72, 0.76)
+
+
+def _hex(rgb) -> int:
+    r, g, b = (int(np.clip(c, 0, 1) * 255) for c in rgb)
+    return (r << 16) | (g << 8) | b
+
+
+def _matrix(R=None, p=None) -> np.ndarray:
+    m = np.eye(4)
+    if R is not None:
+        m[:3, :3] = R
+    if p is not None:
+        m[:3, 3] = p
+    return m
+
+
+class SceneView:
+    """A list of meshcat commands (lowered dicts), built without a server."""
+
+    def __init__(self, camera=(0.35, 0.25, 0.35)):
+        self.commands: list[dict] = []
+        if camera is not None:  # meshcat's default camera sits far away; bring it to tool scale
+            self.commands.append({"type": "set_property", "path": "/Cameras/default/rotated/<object>",
+                                  "property": "position", "value": [float(c) for c in camera]})
+
+    def _set(self, path: str, geometry, material, matrix=None):
+        import meshcat.commands as mc
+        import meshcat.geometry as g
+        from meshcat.path import Path
+
+        p = Path(tuple(x for x in path.split("/") if x))
+        self.commands.append(mc.SetObject(geometry, material if material is not None else g.MeshLambertMaterial(), p).lower())
+        if matrix is not None:
+            self.commands.append(mc.SetTransform(matrix, p).lower())
+
+    def add_object(self, asset, path: str = "object", show_regions: bool = True):
+        import meshcat.geometry as g
+
+        colors = np.asarray(asset.face_colors, np.float64).copy()
+        if show_regions:
+            colors[asset.region_mask("functional")] = FUNCTIONAL_RGB
+            colors[asset.region_mask("avoid")] = AVOID_RGB
+        # per-vertex colours need unshared vertices: one vertex triple per face
+        v = asset.vertices[asset.faces].reshape(-1, 3)
+        c = np.repeat(colors, 3, axis=0)
+        f = np.arange(len(v)).reshape(-1, 3)
+        geom = g.TriangularMeshGeometry(v, f, color=c)
+        self._set(path, geom, g.MeshLambertMaterial(vertexColors=True))
+
+    def add_hand(self, hand, root_pos, root_quat, q, path: str, color=HAND_RGB):
+        """The hand's collision primitives at one grasp (root_quat is (w, x, y, z))."""
+        import meshcat.geometry as g
+
+        R, P = hand.fk_numpy(np.asarray(root_pos)[None], np.asarray(root_quat)[None], np.asarray(q)[None])
+        mat = g.MeshLambertMaterial(color=_hex(color))
+        to_y = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # meshcat cylinders run along y
+        for k, geo in enumerate(hand.geoms):
+            Rw = R[0, geo.link] @ geo.pose.R
+            pw = R[0, geo.link] @ geo.pose.p + P[0, geo.link]
+            base = f"{path}/{hand.links[geo.link].name}_{k}"
+            if geo.kind in ("capsule", "cylinder"):
+                r, hh = geo.size
+                self._set(f"{base}/body", g.Cylinder(2 * hh, r), mat, _matrix(Rw @ to_y, pw))
+                if geo.kind == "capsule":
+                    for s in (-1, 1):
+                        self._set(f"{base}/cap{s + 1}", g.Sphere(r), mat, _matrix(None, pw + s * hh * Rw[:, 2]))
+            elif geo.kind == "box":
+                self._set(base, g.Box((2 * np.asarray(geo.size)).tolist()), mat, _matrix(Rw, pw))
+            else:
+                self._set(base, g.Sphere(geo.size[0]), mat, _matrix(None, pw))
+
+    def add_grasps(self, hand, root_pos, root_quat, q, ok=None, path: str = "grasps"):
+        n = len(q)
+        for i in range(n):
+            color = HAND_RGB if ok is None else (OK_RGB if ok[i] else FAIL_RGB)
+            self.add_hand(hand, root_pos[i], root_quat[i], q[i], f"{path}/{i:04d}", color)
+
+    def add_points(self, points, path: str, color=(0.1, 0.3, 0.9), sizes=None):
+        """Points as small spheres (radius from ``sizes`` in metres, default 3 mm)."""
+        import meshcat.geometry as g
+
+        pts = np.asarray(points, np.float64).reshape(-1, 3)
+        sizes = np.full(len(pts), 0.003) if sizes is None else np.asarray(sizes, np.float64)
+        mat = g.MeshLambertMaterial(color=_hex(color))
+        for i, (p, s) in enumerate(zip(pts, sizes)):
+            self._set(f"{path}/{i}", g.Sphere(float(s)), mat, _matrix(None, p))
+
+    def add_contacts(self, contact_set, path: str = "contacts"):
+        palette = [(0.95, 0.6, 0.1), (0.1, 0.4, 0.95), (0.6, 0.2, 0.8), (0.1, 0.7, 0.7), (0.9, 0.3, 0.6)]
+        for k, (finger, c) in enumerate(sorted(contact_set.fingers.items())):
+            conf = np.asarray(c["confidence"], np.float64)
+            self.add_points(c["position"], f"{path}/{finger}", palette[k % len(palette)], 0.002 + 0.004 * conf / conf.max())
+
+    def add_recording(self, hand, recording: dict, asset=None, fps: float = 30.0):
+        """Playback of a recording (``time`` (T,), ``link_pose`` (T, L, 7) pos + wxyz and
+        optionally ``object_pose`` (T, 7)) as a meshcat animation of /recording."""
+        import meshcat.animation as ma
+        import meshcat.commands as mc
+
+        lp = np.asarray(recording["link_pose"], np.float64)
+        T = lp.shape[0]
+        if lp.ndim != 3 or lp.shape[1] != hand.num_links or lp.shape[2] != 7:
+            raise CordexError("recording", f"link_pose must be (T, {hand.num_links}, 7), got {lp.shape}")
+        # geometry in each link's frame under /recording/<link>, animated by link transforms
+        import meshcat.geometry as g
+
+        mat = g.MeshLambertMaterial(color=_hex(HAND_RGB))
+        to_y = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+        for k, geo in enumerate(hand.geoms):
+            base = f"recording/{hand.links[geo.link].name}/g{k}"
+            if geo.kind in ("capsule", "cylinder"):
+                self._set(base, g.Cylinder(2 * geo.size[1], geo.size[0]), mat, _matrix(geo.pose.R @ to_y, geo.pose.p))
+            elif geo.kind == "box":
+                self._set(base, g.Box((2 * np.asarray(geo.size)).tolist()), mat, _matrix(geo.pose.R, geo.pose.p))
+            else:
+                self._set(base, g.Sphere(geo.size[0]), mat, _matrix(None, geo.pose.p))
+        if asset is not None:
+            self.add_object(asset, "recording/object")
+        anim = ma.Animation(default_framerate=fps)
+        obj_pose = recording.get("object_pose")
+        root = _Root()
+        for t in range(T):
+            with anim.at_frame(root, t) as frame:
+                rec = frame["recording"]
+                for i, l in enumerate(hand.links):
+                    rec[l.name].set_transform(_matrix(quat_to_mat(lp[t, i, 3:]), lp[t, i, :3]))
+                if obj_pose is not None and asset is not None:
+                    op = np.asarray(obj_pose, np.float64)[t]
+                    rec["object"].set_transform(_matrix(quat_to_mat(op[3:]), op[:3]))
+        self.commands.append(mc.SetAnimation(anim, play=True, repetitions=1).lower())
+
+    # ------------------------------------------------------------------ output
+    def write_html(self, path: str) -> str:
+        """A self-contained page: meshcat's viewer script inlined, the commands embedded."""
+        import umsgpack
+
+        import meshcat
+
+        js = os.path.join(os.path.dirname(meshcat.__file__), "viewer", "dist", "main.min.js")
+        with open(js) as f:
+            main_js = f.read()
+        cmds = "\n".join(
+            "viewer.handle_command_bytearray(Uint8Array.from(atob(\"%s\"), c => c.charCodeAt(0)));"
+            % base64.b64encode(umsgpack.packb(c)).decode("ascii") for c in self.commands)
+        html = ("<!DOCTYPE html>\n<html><head><meta charset=utf-8><title>cordex-warp</title>"
+                "<style>body{margin:0} #meshcat-pane{width:100vw;height:100vh;overflow:hidden}</style></head>"
+                "<body><div id=\"meshcat-pane\"></div>\n<script>\n" + main_js + "\n</script>\n<script>\n"
+                "var viewer = new MeshCat.Viewer(document.getElementById(\"meshcat-pane\"));\n" + cmds + "\n</script></body></html>\n")
+        from .hands.formats import write_text_atomic
+
+        write_text_atomic(path, html)
+        return path
+
+    def show_live(self, host: str = "127.0.0.1", port: int | None = None):
+        """Send the scene to a new meshcat server (bound to ``host``); returns (visualizer, url)."""
+        vis = _visualizer_at(host, port)
+        for c in self.commands:
+            vis.window.send(_Lowered(c))
+        return vis, vis.url()
+
+
+class _Root:
+    """Stands in for a Visualizer where meshcat's animation API only needs a root path."""
+
+    def __init__(self):
+        from meshcat.path import Path
+
+        self.path = Path()
+
+
+class _Lowered:
+    """A pre-lowered meshcat command, for Visualizer.window.send."""
+
+    def __init__(self, d):
+        self.d = d
+
+    def lower(self):
+        return self.d
+
+
+_SERVERS: list = []
+
+
+def _visualizer_at(host, port):
+    """Start :mod:`cordex_warp.meshcat_server` bound to ``host`` and connect a Visualizer to it."""
+    import atexit
+    import subprocess
+    import sys
+
+    import meshcat
+
+    args = [sys.executable, "-u", "-m", "cordex_warp.meshcat_server", "--host", host]
+    if port is not None:
+        args += ["--port", str(port)]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    atexit.register(proc.kill)
+    zmq_url = None
+    for line in proc.stdout:
+        if line.startswith("zmq_url="):
+            zmq_url = line.strip().split("=", 1)[1]
+        elif line.startswith("web_url=") and zmq_url:
+            _SERVERS.append(proc)  # kept (and killed at exit) while this process lives
+            return meshcat.Visualizer(zmq_url=zmq_url)
+    raise CordexError(f"--host {host}", "the meshcat server did not start")
+
+
+# ----------------------------------------------------------------------------------- loading
+def _scene_refs(path: str):
+    """(object path, hand path, root pose 7, q) of a cordex grasp scene."""
+    from .scenes.usd_io import _pxr, default_prim, get_attr, open_stage
+
+    _, _, Usd, UsdGeom, _, _ = _pxr()
+    stage = open_stage(path)
+    default_prim(stage, path, "grasp_scene")
+    folder = os.path.dirname(os.path.abspath(path))
+    out = []
+    for prim_path in ("/World/Object", "/World/Hand"):
+        prim = stage.GetPrimAtPath(prim_path)
+        refs = prim.GetMetadata("references") if prim else None
+        items = list(refs.prependedItems) + list(refs.explicitItems) if refs else []
+        if not items:
+            raise CordexError(f"{path}:{prim_path}", "has no asset reference")
+        asset = items[0].assetPath
+        full = asset if os.path.isabs(asset) else os.path.normpath(os.path.join(folder, asset))
+        if not os.path.isfile(full):
+            raise CordexError(f"{path}:{prim_path}", f"references a missing file '{asset}'")
+        out.append(full)
+    hand_prim = stage.GetPrimAtPath("/World/Hand")
+    xf = UsdGeom.Xformable(hand_prim)
+    t = hand_prim.GetAttribute("xformOp:translate").Get()
+    o = hand_prim.GetAttribute("xformOp:orient").Get()
+    del xf
+    q = get_attr(hand_prim, "cordex:q")
+    if t is None or o is None or q is None:
+        raise CordexError(f"{path}:/World/Hand", "missing the grasp pose (xformOp:translate/orient, cordex:q)")
+    pose = np.array([*t, o.GetReal(), *o.GetImaginary()], np.float64)
+    return out[0], out[1], pose, np.asarray(q, np.float64)
+
+
+def build_view(target: str, grasps: str | None = None, contacts: str | None = None, results: str | None = None,
+               recording: str | None = None, indices=None, hand: str | None = None) -> SceneView:
+    """A SceneView for an object USD, a grasp set (.npz), a grasp scene USD, or a recording."""
+    from .hands import load_hand
+    from .scenes.object_usd import read_object_usd
+
+    view = SceneView()
+    ext = os.path.splitext(target)[1].lower()
+    if not os.path.exists(target):
+        raise CordexError(target, "no such file")
+    if ext == ".npz" and grasps is None and recording is None:
+        with np.load(target) as z:
+            is_grasps = "meta" in z.files
+        grasps = target if is_grasps else None
+        recording = None if is_grasps else target
+        target = None
+    if target is not None and ext in (".usd", ".usda", ".usdc"):
+        from .scenes.usd_io import get_attr, open_stage
+
+        stage = open_stage(target)
+        kind = get_attr(stage.GetDefaultPrim(), "cordex:kind") if stage.GetDefaultPrim() else None
+        if kind == "grasp_scene":
+            obj_path, hand_path, pose, q = _scene_refs(target)
+            view.add_object(read_object_usd(obj_path))
+            view.add_grasps(load_hand(hand_path), pose[None, :3], pose[None, 3:], q[None])
+        else:
+            view.add_object(read_object_usd(target))
+    if grasps is not None:
+        from .grasps import load_grasps
+
+        meta, arr = load_grasps(grasps)
+        h = load_hand(hand or meta["hand"])
+        if h.dof != arr["q"].shape[1]:
+            raise CordexError(grasps, f"grasps have {arr['q'].shape[1]} joints, hand '{h.name}' has {h.dof}")
+        sel = np.arange(len(arr["q"])) if indices is None else np.asarray(indices)
+        if sel.size and (sel.min() < 0 or sel.max() >= len(arr["q"])):
+            raise CordexError(f"--index {sel.tolist()}", f"out of range: the grasp set holds {len(arr['q'])} grasps")
+        if target is None:
+            objs = sorted(set(int(arr["object_index"][i]) for i in sel))
+            for o in objs:
+                view.add_object(read_object_usd(meta["objects"][o]["path"]), f"object_{o}")
+        ok = None
+        if results is not None:
+            ok = np.asarray(np.load(results)["success"], bool) if results.endswith(".npz") else None
+        view.add_grasps(h, arr["root_pos"][sel], arr["root_quat"][sel], arr["q"][sel], None if ok is None else ok[sel])
+    if contacts is not None:
+        from .contacts import ContactSet
+
+        view.add_contacts(ContactSet.load(contacts))
+    if recording is not None:
+        with np.load(recording, allow_pickle=False) as z:
+            rec = {k: z[k] for k in z.files}
+        if "link_pose" not in rec:
+            raise CordexError(recording, "not a recording (needs link_pose (T, L, 7))")
+        h = load_hand(hand or str(rec.get("hand", "")) or "inspire")
+        view.add_recording(h, rec)
+    if not view.commands:
+        raise CordexError(str(target), "nothing to show")
+    return view
+
+
+def show_grasps(hand, asset, root_pos, root_quat, q, ok=None, html: str | None = None, host: str = "127.0.0.1"):
+    """Notebook API: show grasps of ``hand`` on ``asset``; writes ``html`` or returns (vis, url)."""
+    view = SceneView()
+    view.add_object(asset)
+    view.add_grasps(hand, np.asarray(root_pos).reshape(-1, 3), np.asarray(root_quat).reshape(-1, 4),
+                    np.asarray(q).reshape(len(np.asarray(root_pos).reshape(-1, 3)), -1), ok)
+    return view.write_html(html) if html else view.show_live(host)
