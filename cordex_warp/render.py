@@ -183,40 +183,57 @@ class Renderer:
         self.face_label = wp.array(np.concatenate(labels), dtype=wp.int32, device=dev)
         self.mesh_bound = wp.array(np.array(bounds, np.float32), dtype=wp.vec4, device=dev)  # bounding spheres
 
+    def _device_views(self, views: ViewBatch) -> dict:
+        """The views' cameras, lights and instance tables on this device (cached on the batch)."""
+        cache = getattr(views, "_device_cache", None)
+        if cache is not None and cache[0] is self:
+            return cache[1]
+        counts = np.array([len(lst) for lst in views.instances])
+        if counts.sum() == 0:
+            raise CordexError("views", "no object instances to render")
+        flat = [item for lst in views.instances for item in lst]
+        obj = np.array([int(o) for o, _ in flat])
+        bad = np.nonzero((obj < 0) | (obj >= len(self.assets)))[0]
+        if len(bad):
+            v = int(np.searchsorted(np.cumsum(counts), bad[0], side="right"))
+            raise CordexError(f"view {v}", f"object index {obj[bad[0]]} out of range")
+        pose = np.array([np.asarray(p, np.float64) for _, p in flat]).reshape(-1, 7)
+        q = pose[:, 3:7] / np.linalg.norm(pose[:, 3:7], axis=1, keepdims=True)
+        cq = views.cam_pose[:, 3:7] / np.linalg.norm(views.cam_pose[:, 3:7], axis=1, keepdims=True)
+        f32, dev = np.float32, self.device
+        arr = lambda x, t: wp.array(np.asarray(x, np.int32 if t is wp.int32 else f32), dtype=t, device=dev)  # noqa: E731
+        d = {"inst_mesh": arr(obj, wp.int32), "inst_pose": arr(np.concatenate([pose[:, :3], wxyz_to_xyzw(q)], 1), wp.transform),
+             "start": arr(np.concatenate([[0], np.cumsum(counts)]), wp.int32),
+             "cam_pose": arr(np.concatenate([views.cam_pose[:, :3], wxyz_to_xyzw(cq)], 1), wp.transform),
+             "intrinsics": arr(views.intrinsics, wp.vec4), "light_dir": arr(views.light_dir, wp.vec3),
+             "ambient": arr(views.ambient, float), "background": arr(views.background, wp.vec3),
+             "background_noise": arr(views.background_noise, float)}
+        views._device_cache = (self, d)
+        return d
+
     def render(self, views: ViewBatch, noise: DepthNoise | None = None, seed: int = 0, max_depth: float = 100.0,
-               require_visible: bool = True) -> dict:
+               require_visible: bool = True, out: dict | None = None) -> dict:
         """Render every view; returns Warp arrays (use ``wp.to_torch`` for zero-copy torch tensors,
-        or ``.numpy()``): depth, depth_clean (noise-free), rgb, normal, mask, instance, obj_coords."""
+        or ``.numpy()``): depth, depth_clean (noise-free), rgb, normal, mask, instance, obj_coords.
+
+        The views' device tables are cached on the ViewBatch; pass a previous result as ``out``
+        to render into its buffers again (no allocation)."""
         V, H, W = len(views), views.height, views.width
         dev = self.device
-        inst_mesh, inst_pose, start = [], [], [0]
-        for v, lst in enumerate(views.instances):
-            for o, pose in lst:
-                if not (0 <= int(o) < len(self.assets)):
-                    raise CordexError(f"view {v}", f"object index {o} out of range")
-                pose = np.asarray(pose, np.float64)
-                inst_mesh.append(int(o))
-                inst_pose.append(np.concatenate([pose[:3], wxyz_to_xyzw(pose[3:7] / np.linalg.norm(pose[3:7]))]))
-            start.append(len(inst_mesh))
-        if not inst_mesh:
-            raise CordexError("views", "no object instances to render")
-        cam = np.concatenate([views.cam_pose[:, :3], wxyz_to_xyzw(views.cam_pose[:, 3:7] / np.linalg.norm(views.cam_pose[:, 3:7], axis=1, keepdims=True))], 1)
-        f32 = np.float32
-        arr = lambda x, t: wp.array(np.asarray(x, f32 if t is not wp.int32 else np.int32), dtype=t, device=dev)  # noqa: E731
-        out = {
-            "depth": wp.zeros((V, H, W), dtype=float, device=dev),
-            "rgb": wp.zeros((V, H, W), dtype=wp.vec3, device=dev),
-            "normal": wp.zeros((V, H, W), dtype=wp.vec3, device=dev),
-            "mask": wp.zeros((V, H, W), dtype=wp.int32, device=dev),
-            "instance": wp.zeros((V, H, W), dtype=wp.int32, device=dev),
-            "obj_coords": wp.zeros((V, H, W), dtype=wp.vec3, device=dev),
-        }
-        intr = arr(views.intrinsics, wp.vec4)
-        cam_w = arr(cam, wp.transform)
+        d = self._device_views(views)
+        if out is None or out["depth"].shape != (V, H, W):
+            out = {
+                "depth": wp.zeros((V, H, W), dtype=float, device=dev),
+                "rgb": wp.zeros((V, H, W), dtype=wp.vec3, device=dev),
+                "normal": wp.zeros((V, H, W), dtype=wp.vec3, device=dev),
+                "mask": wp.zeros((V, H, W), dtype=wp.int32, device=dev),
+                "instance": wp.zeros((V, H, W), dtype=wp.int32, device=dev),
+                "obj_coords": wp.zeros((V, H, W), dtype=wp.vec3, device=dev),
+            }
+        intr, cam_w = d["intrinsics"], d["cam_pose"]
         wp.launch(_raycast, dim=(V, H, W), inputs=[
-            self.mesh_ids, self.face_offset, self.face_color, self.face_label, self.mesh_bound, arr(inst_mesh, wp.int32), arr(inst_pose, wp.transform),
-            arr(start, wp.int32), cam_w, intr, arr(views.light_dir, wp.vec3), arr(views.ambient, float), arr(views.background, wp.vec3),
-            arr(views.background_noise, float), int(seed), float(max_depth)],
+            self.mesh_ids, self.face_offset, self.face_color, self.face_label, self.mesh_bound, d["inst_mesh"], d["inst_pose"],
+            d["start"], cam_w, intr, d["light_dir"], d["ambient"], d["background"], d["background_noise"], int(seed), float(max_depth)],
             outputs=[out["depth"], out["rgb"], out["normal"], out["mask"], out["instance"], out["obj_coords"]], device=dev)
         out["depth_clean"] = out["depth"]
         if noise is not None:

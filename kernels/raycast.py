@@ -94,9 +94,11 @@ def _raycast(
         instance[v, y, x] = best_i
         obj_coords[v, y, x] = best_p
     else:
-        state = wp.rand_init(seed, (v * depth.shape[1] + y) * depth.shape[2] + x)
         a = bg_noise[v]
-        c = bg_color[v] + a * wp.vec3(wp.randf(state) - 0.5, wp.randf(state) - 0.5, wp.randf(state) - 0.5)
+        c = bg_color[v]
+        if a > 0.0:
+            state = wp.rand_init(seed, (v * depth.shape[1] + y) * depth.shape[2] + x)
+            c = c + a * wp.vec3(wp.randf(state) - 0.5, wp.randf(state) - 0.5, wp.randf(state) - 0.5)
         depth[v, y, x] = 0.0
         rgb[v, y, x] = wp.vec3(wp.clamp(c[0], 0.0, 1.0), wp.clamp(c[1], 0.0, 1.0), wp.clamp(c[2], 0.0, 1.0))
         normal[v, y, x] = wp.vec3(0.0)
