@@ -76,18 +76,23 @@ def main():
 @click.option("--hand", "hands", multiple=True, help="Hands to load (default: all built-in).")
 @click.option("--device", default=None, help="Warp device for the batched kernels (default: cuda:0 if present, else cpu).")
 @click.option("--newton/--no-newton", default=True, show_default=True, help="Load every written USD file in Newton as a check.")
+@click.option("--grasps", default=4, show_default=True, help="Grasps per object and hand to adapt (0: skip).")
+@click.option("--iterations", default=200, show_default=True, help="Optimiser iterations.")
+@click.option("--views", default=4, show_default=True, help="RGB-D views per object to render (0: skip).")
 @json_option
-def run_cmd(out, count, seed, categories, hands, device, newton, as_json):
-    """Main job: generate objects of every category, load the hands, write USD, summarise.
+def run_cmd(out, count, seed, categories, hands, device, newton, grasps, iterations, views, as_json):
+    """Main job: objects of every category, hands, USD assets; contacts, adapted grasps, grasp
+    scenes and a viewer page per hand; a small RGB-D dataset; then a summary.
 
-    Resumable: objects already written for the same seed are kept.
+    Objects and renders already written for the same seed are kept (resumable).
     """
     from .pipeline import run_default
 
     t0 = time.time()
     log = (lambda s: None) if as_json else click.echo
     summary = run_default(out, count=count, seed=seed, categories=list(categories) or None,
-                          hands=list(hands) or None, device=device, check_newton=newton, log=log)
+                          hands=list(hands) or None, device=device, check_newton=newton, grasps=grasps,
+                          iterations=iterations, views=views, log=log)
     summary["seconds"] = round(time.time() - t0, 2)
     lines = [f"wrote {summary['objects']['written']} objects, kept {summary['objects']['kept']} "
              f"({len(summary['categories'])} categories) and {len(summary['hands'])} hands to {out}"]
@@ -98,6 +103,12 @@ def run_cmd(out, count, seed, categories, hands, device, newton, as_json):
         lines.append(f"  {c:13s} {len(recs)} objects  regions {', '.join(recs[0]['regions']) if recs else '-'}")
     if newton:
         lines.append(f"  Newton loaded {summary['newton']['loaded']} USD files ({summary['newton']['bodies']} bodies, {summary['newton']['shapes']} shapes)")
+    for a in summary.get("adapt", []):
+        lines.append(f"  adapt {a['hand']:8s} {a['grasps']} grasps in {a['seconds']} s: median contact {a['contact_distance_mm']:.1f} mm, "
+                     f"penetration {a['penetration_mm']:.1f} mm; {a['scenes']} scenes, viewer {a['view']}")
+    if "render" in summary:
+        r = summary["render"]
+        lines.append(f"  render {r['views']} views ({r['rendered']} new) to {r['out']}")
     lines.append(f"done in {summary['seconds']} s")
     _emit(as_json, summary, "\n".join(lines))
 

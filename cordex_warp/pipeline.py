@@ -1,8 +1,10 @@
 """The main job (``cordex run``): the stages chained on a built-in default.
 
-For now: generate objects of every category, load the hands and run their batched FK on the
-device, write everything as USD, and load each USD file back in Newton as a check. Later stages
-(transfer, adapt, verify, render, train) extend this job.
+Generate objects of every category, load the hands and run their batched FK on the device, write
+everything as USD and load each file back in Newton; then, per object, contacts from its labelled
+regions; per hand, adaptation of a few grasps on all objects in one batch, a USD scene of each
+object's lowest-energy grasp and a static viewer page; and a small RGB-D dataset of every object.
+Transfer, verification and training will extend this job.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from .errors import CordexError
 
 
 def run_default(out: str, count: int = 2, seed: int = 0, categories=None, hands=None, device=None,
-                check_newton: bool = True, log=print) -> dict:
+                check_newton: bool = True, grasps: int = 4, iterations: int = 200, views: int = 4, log=print) -> dict:
     from .hands import export_hand, list_hands, load_hand
     from .kernels.fk import fk
     from .objects import CATEGORIES, generate_batch, resolve_category
@@ -57,7 +59,60 @@ def run_default(out: str, count: int = 2, seed: int = 0, categories=None, hands=
         summary["categories"][c] = rows
     if check_newton:
         summary["newton"] = check_newton_loads(usd_files)
+    objects = [r["path"] for recs in summary["categories"].values() for r in recs]
+    if grasps > 0 and objects:
+        summary["adapt"] = _adapt_all(out, objects, hand_names, grasps, iterations, seed, device, log)
+    if views > 0 and objects:
+        from .render import RenderJob, render_dataset
+
+        log(f"rendering {views} views of each of {len(objects)} objects")
+        r = render_dataset(RenderJob(objects, views, 128, 128, noise="stereo", shard_size=64, points=1024, seed=seed),
+                           os.path.join(out, "renders"), device=device)
+        summary["render"] = {k: r[k] for k in ("views", "rendered", "kept", "out", "images_per_s")}
     return summary
+
+
+def _adapt_all(out, objects, hand_names, grasps, iterations, seed, device, log) -> list:
+    """Contacts from regions, adaptation per hand (all objects in one batch), scenes, a viewer page."""
+    from .adapt import AdaptConfig, adapt_files
+    from .contacts import from_regions
+    from .grasps import load_grasps
+    from .hands import load_hand
+    from .scenes.grasp_scene import write_grasp_scene
+    from .scenes.object_usd import read_object_usd
+    from .viewer import SceneView
+
+    cdir = os.path.join(out, "contacts")
+    os.makedirs(cdir, exist_ok=True)
+    contacts = []
+    for p in objects:
+        c = os.path.join(cdir, os.path.splitext(os.path.basename(p))[0] + ".json")
+        from_regions(read_object_usd(p), p, seed=seed).save(c)
+        contacts.append(c)
+    rows = []
+    for name in hand_names:
+        g = os.path.join(out, "grasps", f"{name}.npz")
+        log(f"adapting {grasps} {name} grasps on each of {len(objects)} objects ({iterations} iterations)")
+        s = adapt_files(name, objects, contacts, grasps, g, device=device,
+                        config=AdaptConfig(iterations=iterations, seed=seed, num_samples=1024))
+        meta, arr = load_grasps(g)
+        hand = load_hand(name)
+        scenes = []
+        for o, p in enumerate(objects):
+            mine = np.nonzero(arr["object_index"] == o)[0]
+            best = int(mine[np.argmin(arr["energy"][mine])])
+            scene = os.path.join(out, "scenes", name, f"{meta['objects'][o]['name']}.usda")
+            write_grasp_scene(scene, hand, os.path.join(out, "hands", f"{name}.usda"), p, arr["root_pos"][best],
+                              arr["root_quat"][best], arr["q"][best], grasp_index=best)
+            scenes.append(scene)
+        view = SceneView()
+        first = np.nonzero(arr["object_index"] == 0)[0]
+        view.add_object(read_object_usd(objects[0]))
+        view.add_grasps(hand, arr["root_pos"][first], arr["root_quat"][first], arr["q"][first])
+        page = view.write_html(os.path.join(out, "views", f"{name}_{meta['objects'][0]['name']}.html"))
+        rows.append({"hand": name, "grasps": s["grasps"], "out": g, "contact_distance_mm": s["contact_distance_mm"],
+                     "penetration_mm": s["penetration_mm"], "seconds": s["seconds"], "scenes": len(scenes), "view": page})
+    return rows
 
 
 def check_newton_loads(files) -> dict:

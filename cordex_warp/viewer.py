@@ -173,6 +173,7 @@ class SceneView:
                 "var viewer = new MeshCat.Viewer(document.getElementById(\"meshcat-pane\"));\n" + cmds + "\n</script></body></html>\n")
         from .hands.formats import write_text_atomic
 
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         write_text_atomic(path, html)
         return path
 

@@ -94,11 +94,15 @@ def test_errors_exit_nonzero_and_name_the_input(tmp_path, args, needle):
 
 
 def test_main_job_on_builtin_default(tmp_path):
-    s = run_json("run", "--out", tmp_path / "out", "--count", 1, "--category", "drill", "--category", "syringe")
+    s = run_json("run", "--out", tmp_path / "out", "--count", 1, "--category", "drill", "--category", "syringe",
+                 "--grasps", 2, "--iterations", 5, "--views", 2)
     assert s["objects"]["written"] == 2 and {h["name"] for h in s["hands"]} == {"shadow", "inspire"}
     assert s["newton"]["loaded"] == 4
-    again = run_json("run", "--out", tmp_path / "out", "--count", 1, "--category", "drill", "--category", "syringe", "--no-newton")
-    assert again["objects"]["kept"] == 2
+    assert [a["grasps"] for a in s["adapt"]] == [4, 4] and all(os.path.exists(a["view"]) for a in s["adapt"])
+    assert all(a["scenes"] == 2 for a in s["adapt"]) and s["render"]["views"] == 4
+    again = run_json("run", "--out", tmp_path / "out", "--count", 1, "--category", "drill", "--category", "syringe", "--no-newton",
+                     "--grasps", 0, "--views", 2)
+    assert again["objects"]["kept"] == 2 and again["render"]["kept"] == 4 and "adapt" not in again
 
 
 def test_console_script_entry_point():
