@@ -27,31 +27,32 @@ def prim_name(name: str) -> str:
     return out if out and not out[0].isdigit() else f"_{out}"
 
 
-def new_stage():
-    """An in-memory stage in metres / kilograms, Z up."""
-    _, _, Usd, UsdGeom, UsdPhysics, _ = _pxr()
-    stage = Usd.Stage.CreateInMemory()
+def _units(stage):
+    """Metres, kilograms, Z up: cordex's units on every stage it writes."""
+    _, _, _, UsdGeom, UsdPhysics, _ = _pxr()
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     UsdPhysics.SetStageKilogramsPerUnit(stage, 1.0)
     return stage
 
 
+def new_stage():
+    """An in-memory stage in metres / kilograms, Z up."""
+    _, _, Usd, _, _, _ = _pxr()
+    return _units(Usd.Stage.CreateInMemory())
+
+
 def new_stage_at(path: str):
     """A stage created on disk beside ``path`` (a temporary name), so that relative references
     resolve while authoring; finish it with :func:`commit_stage`."""
-    _, _, Usd, UsdGeom, UsdPhysics, _ = _pxr()
+    _, _, Usd, _, _, _ = _pxr()
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     base, ext = os.path.splitext(os.path.basename(path))
     if ext not in (".usd", ".usda", ".usdc"):
         raise CordexError(path, "USD output must end in .usd, .usda or .usdc")
     tmp = os.path.join(folder, f".{base}.tmp{os.getpid()}{ext}")
-    stage = Usd.Stage.CreateNew(tmp)
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    UsdPhysics.SetStageKilogramsPerUnit(stage, 1.0)
-    return stage, tmp
+    return _units(Usd.Stage.CreateNew(tmp)), tmp
 
 
 def commit_stage(stage, tmp: str, path: str):
