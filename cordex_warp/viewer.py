@@ -274,8 +274,7 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
     if not os.path.exists(target):
         raise CordexError(target, "no such file")
     if ext == ".npz" and grasps is None and recording is None:
-        with np.load(target) as z:
-            is_grasps = "meta" in z.files
+        is_grasps = "meta" in _load_npz(target, "grasp set or recording")
         grasps = target if is_grasps else None
         recording = None if is_grasps else target
         target = None
@@ -306,15 +305,19 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
                 view.add_object(read_object_usd(meta["objects"][o]["path"]), f"object_{o}")
         ok = None
         if results is not None:
-            ok = np.asarray(np.load(results)["success"], bool) if results.endswith(".npz") else None
+            res = _load_npz(results, "verification results")
+            if "success" not in res:
+                raise CordexError(results, "verification results need a 'success' array")
+            ok = np.asarray(res["success"], bool)
+            if len(ok) != len(arr["q"]):
+                raise CordexError(results, f"has {len(ok)} results for {len(arr['q'])} grasps")
         view.add_grasps(h, arr["root_pos"][sel], arr["root_quat"][sel], arr["q"][sel], None if ok is None else ok[sel])
     if contacts is not None:
         from .contacts import ContactSet
 
         view.add_contacts(ContactSet.load(contacts))
     if recording is not None:
-        with np.load(recording, allow_pickle=False) as z:
-            rec = {k: z[k] for k in z.files}
+        rec = _load_npz(recording, "recording")
         if "link_pose" not in rec:
             raise CordexError(recording, "not a recording (needs link_pose (T, L, 7))")
         h = load_hand(hand or str(rec.get("hand", "")) or "inspire")
@@ -322,6 +325,16 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
     if not view.commands:
         raise CordexError(str(target), "nothing to show")
     return view
+
+
+def _load_npz(path: str, what: str) -> dict:
+    if not os.path.isfile(path):
+        raise CordexError(path, "no such file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as e:  # not an npz, truncated, pickled objects
+        raise CordexError(path, f"not a readable {what} ({str(e).splitlines()[0][:120]})") from None
 
 
 def show_grasps(hand, asset, root_pos, root_quat, q, ok=None, html: str | None = None, host: str = "127.0.0.1"):

@@ -87,6 +87,12 @@ def test_export_all_and_bad_inputs(grasp_files, tmp_path):
     assert res.exit_code == 2 and "missing file" in res.stderr
     res = r.invoke(main, ["view", g, "--index", "9", "--html", str(tmp_path / "v.html")])
     assert res.exit_code == 2 and "out of range" in res.stderr
+    (tmp_path / "corrupt.npz").write_bytes(b"not a zip file")
+    for args in (["view", str(tmp_path / "corrupt.npz")], ["view", g, "--results", str(tmp_path / "corrupt.npz")],
+                 ["export-usd", "--hand", "inspire", "--object", obj, "--grasps", str(tmp_path / "corrupt.npz"), "--out", str(tmp_path / "c.usda")]):
+        res = r.invoke(main, args + (["--html", str(tmp_path / "c.html")] if args[0] == "view" else []))
+        assert res.exit_code == 2 and "corrupt.npz" in res.stderr, res.output
+    assert not os.path.exists(tmp_path / "c.html") and not os.path.exists(tmp_path / "c.usda")
 
 
 def _commands(html: str):
