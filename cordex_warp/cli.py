@@ -369,7 +369,7 @@ def export_usd_cmd(hand, object_usd, grasps, index, all_, contacts, no_camera, o
     from .contacts import ContactSet
     from .grasps import load_grasps
     from .hands import export_hand, load_hand
-    from .scenes.grasp_scene import write_grasp_scene
+    from .scenes.grasp_scene import write_scene_of_grasp
     from .scenes.object_usd import read_object_usd
 
     h = load_hand(hand)
@@ -403,11 +403,7 @@ def export_usd_cmd(hand, object_usd, grasps, index, all_, contacts, no_camera, o
     written = []
     for i in picks:
         path = os.path.join(out, f"grasp_{i:04d}.usda") if all_ else out
-        pts = np.asarray(h.points_numpy(arr["root_pos"][i][None], arr["root_quat"][i][None], arr["q"][i][None])[0][0])
-        mk = dict(markers or {})
-        mk["hand_contacts"] = (pts[arr["hand_point"][i]], (0.1, 0.4, 0.95))
-        write_grasp_scene(path, h, hand_usd, object_usd, arr["root_pos"][i], arr["root_quat"][i], arr["q"][i], mk,
-                          camera=not no_camera, grasp_index=int(i))
+        write_scene_of_grasp(path, h, hand_usd, object_usd, arr, int(i), markers, camera=not no_camera)
         written.append(path)
     _emit(as_json, {"written": written, "hand_usd": hand_usd}, f"wrote {len(written)} scene(s): " + ", ".join(written[:3])
           + (" ..." if len(written) > 3 else ""))

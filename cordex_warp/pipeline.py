@@ -78,7 +78,7 @@ def _adapt_all(out, objects, hand_names, grasps, iterations, seed, device, log) 
     from .contacts import from_regions
     from .grasps import load_grasps
     from .hands import load_hand
-    from .scenes.grasp_scene import write_grasp_scene
+    from .scenes.grasp_scene import write_scene_of_grasp
     from .scenes.object_usd import read_object_usd
     from .viewer import SceneView
 
@@ -102,8 +102,7 @@ def _adapt_all(out, objects, hand_names, grasps, iterations, seed, device, log) 
             mine = np.nonzero(arr["object_index"] == o)[0]
             best = int(mine[np.argmin(arr["energy"][mine])])
             scene = os.path.join(out, "scenes", name, f"{meta['objects'][o]['name']}.usda")
-            write_grasp_scene(scene, hand, os.path.join(out, "hands", f"{name}.usda"), p, arr["root_pos"][best],
-                              arr["root_quat"][best], arr["q"][best], grasp_index=best)
+            write_scene_of_grasp(scene, hand, os.path.join(out, "hands", f"{name}.usda"), p, arr, best, hand_contacts=False)
             scenes.append(scene)
         view = SceneView()
         first = np.nonzero(arr["object_index"] == 0)[0]

@@ -233,9 +233,8 @@ def _visualizer_at(host, port):
 # ----------------------------------------------------------------------------------- loading
 def _scene_refs(path: str):
     """(object path, hand path, root pose 7, q) of a cordex grasp scene."""
-    from .scenes.usd_io import _pxr, default_prim, get_attr, open_stage
+    from .scenes.usd_io import default_prim, get_attr, open_stage
 
-    _, _, Usd, UsdGeom, _, _ = _pxr()
     stage = open_stage(path)
     default_prim(stage, path, "grasp_scene")
     folder = os.path.dirname(os.path.abspath(path))
@@ -252,10 +251,8 @@ def _scene_refs(path: str):
             raise CordexError(f"{path}:{prim_path}", f"references a missing file '{asset}'")
         out.append(full)
     hand_prim = stage.GetPrimAtPath("/World/Hand")
-    xf = UsdGeom.Xformable(hand_prim)
     t = hand_prim.GetAttribute("xformOp:translate").Get()
     o = hand_prim.GetAttribute("xformOp:orient").Get()
-    del xf
     q = get_attr(hand_prim, "cordex:q")
     if t is None or o is None or q is None:
         raise CordexError(f"{path}:/World/Hand", "missing the grasp pose (xformOp:translate/orient, cordex:q)")

@@ -97,3 +97,15 @@ def write_grasp_scene(path: str, hand, hand_usd: str, object_usd: str, root_pos,
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def write_scene_of_grasp(path: str, hand, hand_usd: str, object_usd: str, arrays: dict, i: int,
+                         markers: dict | None = None, hand_contacts: bool = True, camera: bool = True):
+    """Grasp ``i`` of a grasp set's ``arrays`` as a scene; with ``hand_contacts`` the hand's
+    resolved contact points are added as a marker set."""
+    mk = dict(markers or {})
+    if hand_contacts:
+        pts = hand.points_numpy(arrays["root_pos"][i][None], arrays["root_quat"][i][None], arrays["q"][i][None])[0][0]
+        mk["hand_contacts"] = (pts[arrays["hand_point"][i]], (0.1, 0.4, 0.95))
+    write_grasp_scene(path, hand, hand_usd, object_usd, arrays["root_pos"][i], arrays["root_quat"][i], arrays["q"][i],
+                      mk or None, camera=camera, grasp_index=int(i))

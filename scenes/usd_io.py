@@ -42,16 +42,21 @@ def new_stage():
     return _units(Usd.Stage.CreateInMemory())
 
 
-def new_stage_at(path: str):
-    """A stage created on disk beside ``path`` (a temporary name), so that relative references
-    resolve while authoring; finish it with :func:`commit_stage`."""
-    _, _, Usd, _, _, _ = _pxr()
+def _temp_usd_path(path: str) -> str:
+    """A temporary file name beside ``path`` (same folder, same USD extension); makes the folder."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     base, ext = os.path.splitext(os.path.basename(path))
     if ext not in (".usd", ".usda", ".usdc"):
         raise CordexError(path, "USD output must end in .usd, .usda or .usdc")
-    tmp = os.path.join(folder, f".{base}.tmp{os.getpid()}{ext}")
+    return os.path.join(folder, f".{base}.tmp{os.getpid()}{ext}")
+
+
+def new_stage_at(path: str):
+    """A stage created on disk beside ``path`` (a temporary name), so that relative references
+    resolve while authoring; finish it with :func:`commit_stage`."""
+    _, _, Usd, _, _, _ = _pxr()
+    tmp = _temp_usd_path(path)
     return _units(Usd.Stage.CreateNew(tmp)), tmp
 
 
@@ -67,12 +72,7 @@ def commit_stage(stage, tmp: str, path: str):
 def save_stage(stage, path: str):
     """Write ``stage`` to ``path`` atomically (a temporary file in the same folder, then rename)."""
     path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    base, ext = os.path.splitext(os.path.basename(path))
-    if ext not in (".usd", ".usda", ".usdc"):
-        raise CordexError(path, "USD output must end in .usd, .usda or .usdc")
-    tmp = os.path.join(folder, f".{base}.tmp{os.getpid()}{ext}")
+    tmp = _temp_usd_path(path)
     try:
         if not stage.GetRootLayer().Export(tmp):
             raise CordexError(path, "USD could not write the file")
