@@ -313,6 +313,59 @@ def adapt_cmd(hand, objects, contacts, num, iterations, seed, samples, device, a
     _emit(as_json, s, "\n".join(lines))
 
 
+# ----------------------------------------------------------------------------------- verify
+@main.command("verify")
+@click.argument("grasps")
+@click.option("--out", required=True, help="Results file (.npz); finished batches wait in <out>.parts/ until the end.")
+@click.option("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu).")
+@click.option("--batch", type=int, default=None, help="Grasps per batch (default: 4096 on a GPU, 8 on the CPU).")
+@click.option("--hand", default=None, help="Hand (built-in name or file); must be the grasp set's hand.")
+@click.option("--mode", type=click.Choice(["sequence", "parallel"]), default="sequence", show_default=True,
+              help="sequence: one world per grasp, pushes in turn; parallel: one world per grasp and direction.")
+@click.option("--epsilon", default=0.001, show_default=True, help="Functional tolerance, m.")
+@click.option("--max-displacement", default=0.02, show_default=True, help="Stability threshold, m.")
+@click.option("--max-rotation", default=None, type=float, help="Optional rotation threshold, degrees.")
+@click.option("--force-scale", default=0.5, show_default=True, help="Push force in N per kg of object mass.")
+@click.option("--close-steps", default=100, show_default=True)
+@click.option("--push-steps", default=100, show_default=True)
+@click.option("--record", default=None, help="Grasp indices to record for playback, comma-separated.")
+@click.option("--restart", is_flag=True, help="Discard the finished batches of an earlier run with other settings.")
+@json_option
+def verify_cmd(grasps, out, device, batch, hand, mode, epsilon, max_displacement, max_rotation, force_scale, close_steps,
+               push_steps, record, restart, as_json):
+    """Verify a grasp set in a batched Newton simulation: six pushes, functional and avoidance checks."""
+    from .verify import VerifyConfig, verify_grasp_set
+
+    try:
+        rec = [int(x) for x in record.split(",") if x.strip()] if record else None
+    except ValueError:
+        raise CordexError(f"--record {record}", "expected comma-separated grasp indices") from None
+    cfg = VerifyConfig(mode=mode, functional_epsilon=epsilon, max_displacement=max_displacement,
+                       max_rotation_deg=max_rotation, force_scale=force_scale, close_steps=close_steps,
+                       push_steps=push_steps)
+    t0 = time.perf_counter()
+
+    def progress(k, n, done, total, rate):
+        if as_json:
+            return
+        width = 30
+        fill = int(width * done / max(total, 1))
+        rate_s = f"{rate:8.1f} grasps/s" if rate else "   (resumed)"
+        end = "\r" if sys.stderr.isatty() and k < n else "\n"
+        click.echo(f"  [{'#' * fill}{'.' * (width - fill)}] {done}/{total} grasps, batch {k}/{n} {rate_s}  "
+                   f"{time.perf_counter() - t0:6.1f} s", err=True, nl=False)
+        click.echo(end, err=True, nl=False)
+
+    s = verify_grasp_set(grasps, out, cfg, device=device, batch=batch, hand=hand, record=rec, restart=restart,
+                         progress=progress)
+    lines = [f"verified {s['grasps']} grasps into {out}: {s['success']} succeed (stable {s['stable']}, functional "
+             f"{s['functional']}, avoidance contact {s['avoid_contact']}); {s['grasps_per_s']} grasps/s on {s['device']}"]
+    if s["resumed"]:
+        lines.append(f"  {s['resumed']} grasps taken from an earlier, interrupted run")
+    lines += [f"  recording: {r}" for r in s["recordings"]]
+    _emit(as_json, s, "\n".join(lines))
+
+
 # ----------------------------------------------------------------------------------- render
 @main.command("render")
 @click.option("--object", "objects", multiple=True, required=True, help="Object USD file or a folder of them (repeatable).")

@@ -46,6 +46,11 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
     return q * np.array([1.0, -1.0, -1.0, -1.0])
 
 
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Vectors ``v`` (..., 3) rotated by (w, x, y, z) quaternions ``q`` (..., 4)."""
+    return np.einsum("...ij,...j->...i", quat_to_mat(q), np.asarray(v, dtype=np.float64))
+
+
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) of (w, x, y, z) quaternions (normalised first)."""
     w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)

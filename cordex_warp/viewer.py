@@ -318,7 +318,11 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
         if "link_pose" not in rec:
             raise CordexError(recording, "not a recording (needs link_pose (T, L, 7))")
         h = load_hand(hand or str(rec.get("hand", "")) or "inspire")
-        view.add_recording(h, rec)
+        asset = None
+        if "object" in rec:  # path relative to the recording (cordex verify --record)
+            obj = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(recording)), str(rec["object"])))
+            asset = read_object_usd(obj)
+        view.add_recording(h, rec, asset)
     if not view.commands:
         raise CordexError(str(target), "nothing to show")
     return view

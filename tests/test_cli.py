@@ -24,7 +24,7 @@ def run_json(*args):
 
 
 @pytest.mark.parametrize("cmd", [[], ["run"], ["hands"], ["hands", "show"], ["hands", "export"], ["objects"],
-                                 ["objects", "generate"], ["objects", "import"], ["objects", "categories"], ["objects", "show"]])
+                                 ["objects", "generate"], ["objects", "import"], ["objects", "categories"], ["objects", "show"], ["verify"]])
 def test_every_command_has_help(cmd):
     out = run(*cmd, "--help").output
     assert "Usage:" in out and len(out) > 100

@@ -1,0 +1,112 @@
+"""Hand-to-region proximity and push forces for the verification stage.
+
+Kernels over (world, sample): the closest approach of groups of hand collision primitives (one
+group per finger, and the whole hand) to sets of object surface samples (functional region,
+avoidance region, whole surface), with exact signed distances to capsules, boxes, spheres and
+cylinders. The verification stage reads these to decide functionality, avoidance contact and
+penetration. All poses are Newton body transforms (``wp.transform``: position, quaternion xyzw).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .losses import GEOM_BOX, GEOM_CAPSULE, GEOM_CYLINDER, GEOM_SPHERE
+
+BIG = 1.0e6
+
+
+@wp.func
+def primitive_signed_distance(kind: int, size: wp.vec3, x: wp.vec3):
+    """Exact signed distance (negative inside) of ``x`` given in the primitive's frame.
+
+    Capsule: size = (radius, half length along z); sphere: (radius); cylinder: (radius, half
+    length); box: half extents.
+    """
+    d = float(0.0)
+    if kind == GEOM_CAPSULE:
+        z = wp.clamp(x[2], -size[1], size[1])
+        diff = x - wp.vec3(0.0, 0.0, z)
+        d = wp.sqrt(wp.dot(diff, diff) + 1.0e-18) - size[0]
+    elif kind == GEOM_SPHERE:
+        d = wp.sqrt(wp.dot(x, x) + 1.0e-18) - size[0]
+    elif kind == GEOM_CYLINDER:
+        qr = wp.sqrt(x[0] * x[0] + x[1] * x[1] + 1.0e-18) - size[0]
+        qz = wp.abs(x[2]) - size[1]
+        outside2 = wp.vec2(wp.max(qr, 0.0), wp.max(qz, 0.0))
+        d = wp.length(outside2) + wp.min(wp.max(qr, qz), 0.0)
+    elif kind == GEOM_BOX:
+        e = wp.vec3(wp.abs(x[0]) - size[0], wp.abs(x[1]) - size[1], wp.abs(x[2]) - size[2])
+        outside3 = wp.vec3(wp.max(e[0], 0.0), wp.max(e[1], 0.0), wp.max(e[2], 0.0))
+        d = wp.length(outside3) + wp.min(wp.max(e[0], wp.max(e[1], e[2])), 0.0)
+    return d
+
+
+@wp.kernel
+def _region_proximity(
+    # Model:
+    geom_body: wp.array(dtype=wp.int32),  # body index within a world
+    geom_kind: wp.array(dtype=wp.int32),
+    geom_pose: wp.array(dtype=wp.transform),  # in the body frame
+    geom_size: wp.array(dtype=wp.vec3),
+    geom_group: wp.array(dtype=wp.int32),  # finger group of the geom, -1 for none
+    num_groups: int,  # finger groups; group num_groups is the whole hand
+    sample_pos: wp.array(dtype=wp.vec3),  # object frame
+    sample_set: wp.array(dtype=wp.int32),  # which sample set each sample belongs to
+    bodies_per_world: int,
+    object_body: int,  # body index of the object within a world
+    # Data in:
+    body_q: wp.array(dtype=wp.transform),
+    # Data out:
+    dist: wp.array3d(dtype=float),  # (world, set, group + 1), initialised to BIG
+):
+    w, s = wp.tid()
+    base = w * bodies_per_world
+    x = wp.transform_point(body_q[base + object_body], sample_pos[s])
+    k = sample_set[s]
+    for g in range(geom_body.shape[0]):
+        X = wp.transform_multiply(body_q[base + geom_body[g]], geom_pose[g])
+        d = primitive_signed_distance(geom_kind[g], geom_size[g], wp.transform_point(wp.transform_inverse(X), x))
+        wp.atomic_min(dist, w, k, num_groups, d)
+        if geom_group[g] >= 0:
+            wp.atomic_min(dist, w, k, geom_group[g], d)
+
+
+def region_proximity(geoms, samples, bodies_per_world: int, object_body: int, body_q, num_worlds: int, num_sets: int):
+    """(world, set, group) closest signed distance between hand groups and object sample sets.
+
+    ``geoms``: dict of device arrays body/kind/pose/size/group and ``num_groups``; ``samples``:
+    dict of device arrays pos/set. The last group index is the whole hand.
+    """
+    dev = body_q.device
+    dist = wp.full((num_worlds, num_sets, geoms["num_groups"] + 1), BIG, dtype=float, device=dev)
+    wp.launch(_region_proximity, dim=(num_worlds, samples["pos"].shape[0]),
+              inputs=[geoms["body"], geoms["kind"], geoms["pose"], geoms["size"], geoms["group"], geoms["num_groups"],
+                      samples["pos"], samples["set"], bodies_per_world, object_body, body_q],
+              outputs=[dist], device=dev)
+    return dist
+
+
+@wp.kernel
+def _push_forces(
+    # Model:
+    bodies_per_world: int,
+    object_body: int,
+    # Data in:
+    force: wp.array(dtype=wp.vec3),  # (world,) world-frame force on the object
+    # Data out:
+    body_f: wp.array(dtype=wp.spatial_vector),
+):
+    b = wp.tid()
+    w = b // bodies_per_world
+    f = wp.spatial_vector(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    if b - w * bodies_per_world == object_body:
+        v = force[w]
+        f = wp.spatial_vector(v[0], v[1], v[2], 0.0, 0.0, 0.0)
+    body_f[b] = f
+
+
+def push_forces(bodies_per_world: int, object_body: int, force, body_f):
+    """Write ``body_f``: the per-world force on each object's centre of mass, zero elsewhere."""
+    wp.launch(_push_forces, dim=body_f.shape[0], inputs=[bodies_per_world, object_body, force], outputs=[body_f],
+              device=body_f.device)

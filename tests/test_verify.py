@@ -1,0 +1,265 @@
+"""Verification in Newton: good grasps hold, bad ones fail, regions are judged, jobs resume.
+
+The test grasps are built independently of the adaptation stage: the hand is placed with the
+bar in front of its palm and each closing actuator is advanced until one of its links comes
+within 0.5 mm of the box (analytic box distance of the hand's primitives, NumPy only).
+"""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import trimesh
+from click.testing import CliRunner
+
+from cordex_warp.cli import main
+from cordex_warp.errors import CordexError
+from cordex_warp.grasps import save_grasps
+from cordex_warp.objects.asset import ObjectAsset
+from cordex_warp.scenes.object_usd import write_object_usd
+from cordex_warp.transforms import quat_to_mat
+
+HALF = np.array([0.05, 0.0175, 0.0175])  # the bar: 10 x 3.5 x 3.5 cm, 500 kg/m^3
+# hand placements (object centre in the palm frame) and starting thumb rotation found to give
+# a wrapping grasp for each hand
+PLACEMENT = {"shadow": (np.array([0.02, -0.03, 0.1]), None), "inspire": (np.array([0.02, -0.05, 0.12]), 1.3)}
+SHORT = dict(close_steps=60, push_steps=12)
+
+
+def _box_sdf(x, half):
+    e = np.abs(x) - half
+    return np.linalg.norm(np.maximum(e, 0), axis=-1) + np.minimum(e.max(-1), 0)
+
+
+def _geom_core(g, n=9):
+    if g.kind in ("capsule", "cylinder"):
+        z = np.linspace(-g.size[1], g.size[1], n)
+        return np.stack([np.zeros(n), np.zeros(n), z], 1), g.size[0]
+    if g.kind == "sphere":
+        return np.zeros((1, 3)), g.size[0]
+    u = np.linspace(-1, 1, 5)
+    grid = np.stack(np.meshgrid(u, u, u), -1).reshape(-1, 3)
+    return grid[np.abs(grid).max(1) == 1] * np.asarray(g.size), 0.0
+
+
+def hand_box_clearance(h, rp, rq, q, links=None, centre=np.zeros(3), half=HALF):
+    R, P = h.fk_numpy(rp[None], rq[None], q[None])
+    best = np.inf
+    for g in h.geoms:
+        if links is None or g.link in links:
+            pts, r = _geom_core(g)
+            x = pts @ (R[0, g.link] @ quat_to_mat(g.pose.q)).T + R[0, g.link] @ g.pose.p + P[0, g.link]
+            best = min(best, _box_sdf(x - centre, half).min() - r)
+    return best
+
+
+def closing_grasp(h):
+    """(root_pos, root_quat, q): the hand closed on the bar from its placement."""
+    centre, thumb = PLACEMENT[h.name]
+    rp, rq = -centre, np.array([1.0, 0, 0, 0])
+    q = h.open_pose.copy()
+    if thumb is not None:
+        q[h.actuated.index("thumb_yaw_joint")] = thumb
+    for a in range(h.dof):
+        if h.close_direction[a] == 0:
+            continue
+        links = {i for i in range(h.num_links) if h.link_joint[i] >= 0 and h.joint_src[h.link_joint[i]] == a}
+        while True:
+            qn = np.clip(q + 0.01 * h.close_direction * (np.arange(h.dof) == a), h.lower, h.upper)
+            if np.allclose(qn, q) or hand_box_clearance(h, rp, rq, qn, links) < 5e-4:
+                break
+            q = qn
+    return rp, rq, q
+
+
+def bar_asset(functional="all", avoid=None, fingers=("thumb", "index")):
+    m = trimesh.creation.box(2 * HALF)
+    n = np.asarray(m.face_normals)
+
+    def faces(spec):
+        if isinstance(spec, str):
+            return np.arange(len(m.faces))
+        return np.nonzero(n @ np.asarray(spec, float) > 0.9)[0]
+
+    regions = {"functional_grip": faces(functional)}
+    if avoid is not None:
+        regions["avoid_part"] = faces(avoid)
+    a = ObjectAsset("bar", "test", np.asarray(m.vertices), np.asarray(m.faces), np.full((len(m.faces), 3), 0.6),
+                    regions, [np.asarray(m.vertices)], fingers)
+    return a.compute_mass_properties(500.0)
+
+
+@pytest.fixture(scope="module")
+def bar(tmp_path_factory):
+    d = tmp_path_factory.mktemp("verify")
+    a = bar_asset()
+    p = str(d / "bar.usda")
+    write_object_usd(a, p)
+    return a, p
+
+
+def _variants(h):
+    """The closed grasp, the same grasp with the hand opened, and moved 5 cm away from the bar."""
+    rp, rq, q = closing_grasp(h)
+    away = rp + np.array([0.0, 0.05, -0.05])  # 5 cm back along the palm normal and 5 cm down the wrist
+    return (np.stack([rp, rp, away]), np.stack([rq] * 3), np.stack([q, h.open_pose, q]))
+
+
+@pytest.mark.parametrize("name", ["inspire", "shadow"])
+def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands, exported, bar, name):
+    from cordex_warp.verify import Verifier
+
+    h = hands[name]
+    rp, rq, q = _variants(h)
+    assert -0.002 < hand_box_clearance(h, rp[0], rq[0], q[0]) < 0.001  # the closed grasp touches the bar
+    assert hand_box_clearance(h, rp[2], rq[2], q[2]) > 0.005  # moved away: clear of the bar
+    v = Verifier(h, exported[(name, "usd")], bar[1], bar[0], 3, device="cpu")  # the default (D(R,O)) protocol
+    r = v.run(rp, rq, q)
+    assert r["displacement"].shape == (3, 6)
+    assert r["stable"][0] and np.all(r["displacement"][0] < 0.02), r["displacement"][0]
+    assert r["functional"][0] and r["success"][0] and r["failure"][0] == ""
+    assert not r["stable"][1] and not r["stable"][2]
+    assert r["failure"][1].startswith("unstable") and r["failure"][2].startswith("unstable")
+    # an untouched free object under 0.5 x mass N for 100 steps of 10 ms moves 0.25 m along the first push
+    assert r["displacement"][2, 0] == pytest.approx(0.5 * 0.5 * 1.0 ** 2, rel=0.1)
+    assert r["penetration"][2] == 0.0 and r["penetration"][0] < 0.01
+
+
+def test_result_of_a_grasp_does_not_depend_on_its_batch(hands, exported, bar):
+    from cordex_warp.verify import Verifier, VerifyConfig
+
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    cfg = VerifyConfig(**SHORT)
+    alone = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 1, cfg, "cpu").run(rp[:1], rq[:1], q[:1])
+    mixed = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 4, cfg, "cpu")
+    together = mixed.run(rp[[2, 0, 1]], rq[[2, 0, 1]], q[[2, 0, 1]])
+    for k in ("displacement", "rotation", "penetration", "finger_distance"):
+        np.testing.assert_allclose(together[k][1], alone[k][0], atol=1e-6, err_msg=k)
+    # a padded, shorter batch on the same model: the same numbers again
+    again = mixed.run(rp[:1], rq[:1], q[:1])
+    np.testing.assert_allclose(again["displacement"][0], alone["displacement"][0], atol=1e-6)
+
+
+def test_functional_and_avoidance_regions_are_judged(hands, exported, bar):
+    from cordex_warp.verify import Verifier, VerifyConfig
+
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    cfg = VerifyConfig(**SHORT)
+    # each face of the bar as a thin box: the one farthest from the hand, the one the index finger touches
+    normals = np.vstack([np.eye(3), -np.eye(3)])
+    slab = [(n * HALF, np.where(n != 0, 1e-4, HALF)) for n in normals]
+    clear = [hand_box_clearance(h, rp[0], rq[0], q[0], None, c, hh) for c, hh in slab]
+    index_links = {i for i, l in enumerate(h.links) if l.name.startswith("index")}
+    near_index = [hand_box_clearance(h, rp[0], rq[0], q[0], index_links, c, hh) for c, hh in slab]
+    far_end, touched = normals[int(np.argmax(clear))], normals[int(np.argmin(near_index))]
+    assert max(clear) > 0.01 and min(near_index) < 0.001
+    cases = {
+        "clean": bar_asset("all", avoid=far_end),
+        "finger_on_avoid": bar_asset("all", avoid=touched),
+        "functional_elsewhere": bar_asset(far_end),
+    }
+    out = {}
+    for k, asset in cases.items():
+        out[k] = Verifier(h, exported[("inspire", "usd")], bar[1], asset, 1, cfg, "cpu").run(rp[:1], rq[:1], q[:1])
+    assert out["clean"]["functional"][0] and not out["clean"]["avoid_contact"][0]
+    assert out["clean"]["avoid_distance"][0] > 0.005
+    assert out["finger_on_avoid"]["avoid_contact"][0] and not out["finger_on_avoid"]["success"][0]
+    assert "avoid_contact" in out["finger_on_avoid"]["failure"][0]
+    assert not out["functional_elsewhere"]["functional"][0] and "not_functional" in out["functional_elsewhere"]["failure"][0]
+    assert np.all(out["clean"]["finger_distance"][0][[h.fingers.index("thumb"), h.fingers.index("index")]] <= 0.001)
+
+
+def _grasp_file(path, h, object_usd, rp, rq, q):
+    n = len(q)
+    meta = {"hand": h.name, "hand_source": "builtin", "actuated": list(h.actuated), "joints": h.joint_names,
+            "fingers": list(h.fingers), "terms": [], "objects": [{"name": "bar", "path": object_usd}]}
+    f = len(h.fingers)
+    arrays = dict(root_pos=rp, root_quat=rq, q=q, q_full=h.full_q(q), object_index=np.zeros(n, np.int32),
+                  hand_point=np.zeros((n, f), np.int32), object_candidate=np.full((n, f), -1, np.int32),
+                  terms=np.zeros((n, 0)), energy=np.zeros(n), energy_initial=np.zeros(n),
+                  contact_distance=np.zeros((n, f)), target_distance=np.zeros((n, f)), penetration=np.zeros(n))
+    save_grasps(str(path), meta, arrays)
+    return str(path)
+
+
+def _cli(*args, code=0):
+    r = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    assert r.exit_code == code, r.output
+    return r
+
+
+def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path):
+    from cordex_warp.verify import VerifyConfig, load_results, verify_grasp_set
+
+    h = hands["inspire"]
+    gp = _grasp_file(tmp_path / "g.npz", h, bar[1], *_variants(h))
+    steps = ["--close-steps", SHORT["close_steps"], "--push-steps", SHORT["push_steps"]]
+    full = json.loads(_cli("verify", gp, "--out", tmp_path / "full.npz", "--batch", 1, "--device", "cpu", *steps,
+                           "--json").stdout)
+    assert full["grasps"] == 3 and full["success"] == 1 and full["stable"] == 1 and full["simulated"] == 3
+    assert full["grasps_per_s"] > 0
+
+    class Killed(Exception):
+        pass
+
+    def kill_after_first(k, n, done, total, rate):
+        if k == 1:
+            raise Killed
+
+    out = str(tmp_path / "res.npz")
+    with pytest.raises(Killed):
+        verify_grasp_set(gp, out, VerifyConfig(**SHORT), device="cpu", batch=1, progress=kill_after_first)
+    assert not os.path.exists(out) and os.listdir(out + ".parts")  # only the finished batch is kept
+    _cli("verify", gp, "--out", out, "--batch", 1, "--device", "cpu", "--push-steps", 5, code=2)  # other settings
+    s = json.loads(_cli("verify", gp, "--out", out, "--batch", 1, "--device", "cpu", *steps, "--record", "1",
+                        "--json").stdout)
+    assert s["resumed"] == 1 and s["simulated"] == 2 and not os.path.exists(out + ".parts")
+    ma, a = load_results(out)
+    _, b = load_results(str(tmp_path / "full.npz"))
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert ma["protocol"]["close_steps"] == SHORT["close_steps"] and ma["directions"] == ["+x", "+y", "+z", "-x", "-y", "-z"]
+    assert list(a["success"]) == [True, False, False] and a["failure"][1].startswith("unstable")
+    # the recording plays back in the viewer, with the object
+    from cordex_warp.viewer import build_view
+
+    rec = s["recordings"][0]
+    with np.load(rec) as z:
+        assert z["link_pose"].shape == (SHORT["close_steps"] + 6 * SHORT["push_steps"] + 1, h.num_links, 7)
+        np.testing.assert_allclose(z["object_pose"][0], [0, 0, 0, 1, 0, 0, 0], atol=1e-5)  # starts in the grasp frame
+        np.testing.assert_allclose(z["link_pose"][0, 0, :3], -PLACEMENT["inspire"][0], atol=1e-5)
+    view = build_view(rec)
+    assert any("recording/object" in str(c) for c in view.commands)
+    # the viewer colours grasps by these results
+    build_view(gp, results=out)
+
+
+def test_verify_bad_inputs_fail_cleanly(hands, bar, tmp_path):
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    gp = _grasp_file(tmp_path / "g.npz", h, bar[1], rp, rq, q)
+    r = _cli("verify", gp, "--out", tmp_path / "r.npz", "--hand", "shadow", "--device", "cpu", code=2)
+    assert "inspire" in r.output
+    with np.load(gp) as z:
+        d = {k: z[k] for k in z.files}
+    d["root_pos"] = d["root_pos"].copy()
+    d["root_pos"][1, 0] = np.nan
+    np.savez(tmp_path / "nan.npz", **d)
+    assert "grasp 1" in _cli("verify", tmp_path / "nan.npz", "--out", tmp_path / "r.npz", "--device", "cpu", code=2).output
+    d["root_pos"][1, 0] = 0.0
+    d["q"] = np.zeros((3, 22))
+    np.savez(tmp_path / "joints.npz", **d)
+    assert "joints" in _cli("verify", tmp_path / "joints.npz", "--out", tmp_path / "r.npz", "--device", "cpu", code=2).output
+    broken = tmp_path / "broken.usda"
+    broken.write_text("#usda 1.0\n(this is not usd")
+    bp = _grasp_file(tmp_path / "b.npz", h, str(broken), rp, rq, q)
+    assert "broken.usda" in _cli("verify", bp, "--out", tmp_path / "r.npz", "--device", "cpu", code=2).output
+    assert "out of range" in _cli("verify", gp, "--out", tmp_path / "r.npz", "--record", "7", "--device", "cpu", code=2).output
+    assert not os.path.exists(tmp_path / "r.npz")
+    with pytest.raises(CordexError):
+        from cordex_warp.verify import VerifyConfig
+
+        VerifyConfig(directions=("+w",))
