@@ -79,10 +79,11 @@ def main():
 @click.option("--grasps", default=4, show_default=True, help="Grasps per object and hand to adapt (0: skip).")
 @click.option("--iterations", default=200, show_default=True, help="Optimiser iterations.")
 @click.option("--views", default=4, show_default=True, help="RGB-D views per object to render (0: skip).")
+@click.option("--verify/--no-verify", default=True, show_default=True, help="Verify the adapted grasps in Newton.")
 @json_option
-def run_cmd(out, count, seed, categories, hands, device, newton, grasps, iterations, views, as_json):
-    """Main job: objects of every category, hands, USD assets; contacts, adapted grasps, grasp
-    scenes and a viewer page per hand; a small RGB-D dataset; then a summary.
+def run_cmd(out, count, seed, categories, hands, device, newton, grasps, iterations, views, verify, as_json):
+    """Main job: objects of every category, hands, USD assets; contacts, adapted grasps, their
+    verification in Newton, grasp scenes and a viewer page per hand; a small RGB-D dataset; then a summary.
 
     Objects and renders already written for the same seed are kept (resumable).
     """
@@ -92,7 +93,7 @@ def run_cmd(out, count, seed, categories, hands, device, newton, grasps, iterati
     log = (lambda s: None) if as_json else click.echo
     summary = run_default(out, count=count, seed=seed, categories=list(categories) or None,
                           hands=list(hands) or None, device=device, check_newton=newton, grasps=grasps,
-                          iterations=iterations, views=views, log=log)
+                          iterations=iterations, views=views, verify=verify, log=log)
     summary["seconds"] = round(time.time() - t0, 2)
     lines = [f"wrote {summary['objects']['written']} objects, kept {summary['objects']['kept']} "
              f"({len(summary['categories'])} categories) and {len(summary['hands'])} hands to {out}"]
@@ -106,6 +107,10 @@ def run_cmd(out, count, seed, categories, hands, device, newton, grasps, iterati
     for a in summary.get("adapt", []):
         lines.append(f"  adapt {a['hand']:8s} {a['grasps']} grasps in {a['seconds']} s: median contact {a['contact_distance_mm']:.1f} mm, "
                      f"penetration {a['penetration_mm']:.1f} mm; {a['scenes']} scenes, viewer {a['view']}")
+        if a.get("verify"):
+            v = a["verify"]
+            lines.append(f"  verify {a['hand']:8s} {v['success']}/{a['grasps']} succeed (stable {v['stable']}, functional "
+                         f"{v['functional']}), {v['grasps_per_s']} grasps/s -> {v['out']}")
     if "render" in summary:
         r = summary["render"]
         lines.append(f"  render {r['views']} views ({r['rendered']} new) to {r['out']}")

@@ -2,9 +2,10 @@
 
 Generate objects of every category, load the hands and run their batched FK on the device, write
 everything as USD and load each file back in Newton; then, per object, contacts from its labelled
-regions; per hand, adaptation of a few grasps on all objects in one batch, a USD scene of each
-object's lowest-energy grasp and a static viewer page; and a small RGB-D dataset of every object.
-Transfer, verification and training will extend this job.
+regions; per hand, adaptation of a few grasps on all objects in one batch, their verification in
+Newton (six pushes, functional and avoidance checks), a USD scene of each object's lowest-energy
+grasp and a static viewer page coloured by the verification; and a small RGB-D dataset of every
+object. Transfer and training will extend this job.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ from .errors import CordexError
 
 
 def run_default(out: str, count: int = 2, seed: int = 0, categories=None, hands=None, device=None,
-                check_newton: bool = True, grasps: int = 4, iterations: int = 200, views: int = 4, log=print) -> dict:
+                check_newton: bool = True, grasps: int = 4, iterations: int = 200, views: int = 4, verify: bool = True,
+                log=print) -> dict:
     from .hands import export_hand, list_hands, load_hand
     from .kernels.fk import fk
     from .objects import CATEGORIES, generate_batch, resolve_category
@@ -61,7 +63,7 @@ def run_default(out: str, count: int = 2, seed: int = 0, categories=None, hands=
         summary["newton"] = check_newton_loads(usd_files)
     objects = [r["path"] for recs in summary["categories"].values() for r in recs]
     if grasps > 0 and objects:
-        summary["adapt"] = _adapt_all(out, objects, hand_names, grasps, iterations, seed, device, log)
+        summary["adapt"] = _adapt_all(out, objects, hand_names, grasps, iterations, seed, device, log, verify)
     if views > 0 and objects:
         from .render import RenderJob, render_dataset
 
@@ -72,8 +74,8 @@ def run_default(out: str, count: int = 2, seed: int = 0, categories=None, hands=
     return summary
 
 
-def _adapt_all(out, objects, hand_names, grasps, iterations, seed, device, log) -> list:
-    """Contacts from regions, adaptation per hand (all objects in one batch), scenes, a viewer page."""
+def _adapt_all(out, objects, hand_names, grasps, iterations, seed, device, log, verify=True) -> list:
+    """Contacts from regions, adaptation per hand (all objects in one batch), verification, scenes, a viewer page."""
     from .adapt import AdaptConfig, adapt_files
     from .contacts import from_regions
     from .grasps import load_grasps
@@ -97,6 +99,16 @@ def _adapt_all(out, objects, hand_names, grasps, iterations, seed, device, log) 
                         config=AdaptConfig(iterations=iterations, seed=seed, num_samples=1024))
         meta, arr = load_grasps(g)
         hand = load_hand(name)
+        ver, ok = None, None
+        if verify:
+            from .verify import verify_grasp_set
+
+            res_path = os.path.join(out, "verify", f"{name}.npz")
+            log(f"verifying {s['grasps']} {name} grasps in Newton (six pushes each)")
+            ver = verify_grasp_set(g, res_path, device=device)
+            with np.load(res_path) as z:
+                ok = z["success"]
+            log(f"  {ver['success']} succeed (stable {ver['stable']}, functional {ver['functional']}) -> {res_path}")
         scenes = []
         for o, p in enumerate(objects):
             mine = np.nonzero(arr["object_index"] == o)[0]
@@ -107,10 +119,11 @@ def _adapt_all(out, objects, hand_names, grasps, iterations, seed, device, log) 
         view = SceneView()
         first = np.nonzero(arr["object_index"] == 0)[0]
         view.add_object(read_object_usd(objects[0]))
-        view.add_grasps(hand, arr["root_pos"][first], arr["root_quat"][first], arr["q"][first])
+        view.add_grasps(hand, arr["root_pos"][first], arr["root_quat"][first], arr["q"][first], None if ok is None else ok[first])
         page = view.write_html(os.path.join(out, "views", f"{name}_{meta['objects'][0]['name']}.html"))
         rows.append({"hand": name, "grasps": s["grasps"], "out": g, "contact_distance_mm": s["contact_distance_mm"],
-                     "penetration_mm": s["penetration_mm"], "seconds": s["seconds"], "scenes": len(scenes), "view": page})
+                     "penetration_mm": s["penetration_mm"], "seconds": s["seconds"], "scenes": len(scenes), "view": page,
+                     "verify": None if ver is None else {k: ver[k] for k in ("out", "stable", "functional", "success", "grasps_per_s")}})
     return rows
 
 

@@ -61,6 +61,7 @@ class VerifyConfig:
     """The verification protocol; every field is written into each results file."""
 
     mode: str = "sequence"  # "sequence": one world per grasp; "parallel": one per grasp and direction
+    backend: str = "warp"  # "warp": MuJoCo Warp + Newton contacts; "mujoco_cpu": MuJoCo C, its own contacts (1 world)
     directions: tuple = ("+x", "+y", "+z", "-x", "-y", "-z")
     dt: float = 0.01  # s per step
     substeps: int = 2
@@ -94,6 +95,8 @@ class VerifyConfig:
         where = "verification protocol"
         if self.mode not in ("sequence", "parallel"):
             raise CordexError(where, f"mode must be 'sequence' or 'parallel', got '{self.mode}'")
+        if self.backend not in ("warp", "mujoco_cpu"):
+            raise CordexError(where, f"backend must be 'warp' or 'mujoco_cpu', got '{self.backend}'")
         bad = [d for d in self.directions if d not in DIRECTIONS]
         if bad or not self.directions:
             raise CordexError(where, f"directions must be among {list(DIRECTIONS)}, got {list(self.directions)}")
@@ -202,12 +205,23 @@ class Verifier:
         b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
         b.replicate(tb, self.worlds)
         self.model = m = b.finalize(device=self.device)
+        cpu = cfg.backend == "mujoco_cpu"
+        if cpu and self.worlds != 1:
+            raise CordexError("verify", "the mujoco_cpu backend simulates one world: use batches of one grasp")
         self.solver = newton.solvers.SolverMuJoCo(
-            m, use_mujoco_contacts=False, solver="newton", integrator=cfg.integrator, cone=cfg.cone,
+            m, use_mujoco_contacts=cpu, use_mujoco_cpu=cpu, solver="newton", integrator=cfg.integrator, cone=cfg.cone,
             iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, nconmax=cfg.contacts_per_world,
             njmax=4 * cfg.contacts_per_world)
-        self.pipeline = newton.CollisionPipeline(m, deterministic=True)
-        self.contacts = self.pipeline.contacts()
+        opt = getattr(getattr(self.solver, "mjw_model", None), "opt", None)
+        if opt is not None and hasattr(opt, "warn_overflow"):  # an unconverged line search is not an error here
+            try:
+                import mujoco_warp as mjw
+
+                opt.warn_overflow &= ~int(mjw.OverflowType.LS_ITERATIONS)
+            except (ImportError, AttributeError, TypeError):
+                pass
+        self.pipeline = None if cpu else newton.CollisionPipeline(m, deterministic=True)
+        self.contacts = None if cpu else self.pipeline.contacts()
         self.states = [m.state(), m.state()]
         self.scratch = m.state()
         self.control = m.control()
@@ -257,7 +271,8 @@ class Verifier:
         from .kernels.proximity import push_forces
 
         s = self.states
-        self.pipeline.collide(s[0], self.contacts)
+        if self.pipeline is not None:
+            self.pipeline.collide(s[0], self.contacts)
         n = self.cfg.substeps
         for i in range(n):
             src, dst = s[i % 2], s[(i + 1) % 2]

@@ -1,0 +1,128 @@
+"""Benchmark: grasps fully verified per second (six pushes), batched Newton on one device vs per-grasp CPU MuJoCo.
+
+    python benchmarks/bench_verify.py --device cuda:0                 # 4096 grasps per hand on the GPU
+    python benchmarks/bench_verify.py --device cpu --grasps 4 --cpu-grasps 2 --adapt-iterations 20   # smoke test
+
+For each hand: grasps are adapted (a short run of the adaptation stage) on a generated object
+of --category; then the same verification protocol (D(R,O)'s defaults, ``VerifyConfig``) runs
+(a) batched: one Newton model of --grasps worlds, SolverMuJoCo on MuJoCo Warp with Newton's
+collision pipeline, the step captured as a CUDA graph, timed on a second batch after a warm-up
+batch (so compilation and capture are excluded), and (b) the per-grasp reference: the same
+protocol, one grasp at a time, on MuJoCo's C backend (``use_mujoco_cpu``, its own collision),
+what CPU pipelines such as DexGraspBench run per worker process. Both run in this process;
+the reference is timed on --cpu-grasps grasps. Prints a table and writes JSON (--out).
+Counting the work: 700 steps x 2 substeps per grasp (sequence mode).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import tempfile
+import time
+
+import numpy as np
+
+
+def _grasps(hand, asset, n, iterations, device):
+    from cordex_warp.adapt import AdaptConfig, Adapter
+    from cordex_warp.contacts import from_regions
+
+    ad = Adapter(hand, [asset], [from_regions(asset)], device, AdaptConfig(iterations=iterations, seed=0))
+    r = ad.run(n)
+    return r["root_pos"], r["root_quat"], r["q"]
+
+
+def bench_hand(name, args, device, tmp):
+    import warp as wp
+
+    from cordex_warp.hands import export_hand, load_hand
+    from cordex_warp.objects import generate_object
+    from cordex_warp.scenes.object_usd import write_object_usd
+    from cordex_warp.verify import Verifier, VerifyConfig
+
+    hand = load_hand(name)
+    asset = generate_object(args.category, 0, 0)
+    obj_usd, hand_usd = os.path.join(tmp, f"{asset.name}.usda"), os.path.join(tmp, f"{name}.usda")
+    write_object_usd(asset, obj_usd)
+    export_hand(hand, "usd", hand_usd)
+    n = args.grasps
+    rp, rq, q = _grasps(hand, asset, 2 * n, args.adapt_iterations, device)
+    cfg = VerifyConfig(mode=args.mode)
+
+    t = time.perf_counter()
+    v = Verifier(hand, hand_usd, obj_usd, asset, n, cfg, device)
+    build_s = time.perf_counter() - t
+    t = time.perf_counter()
+    v.run(rp[:n], rq[:n], q[:n])  # warm-up: compilation, graph capture
+    wp.synchronize_device(device)
+    warm_s = time.perf_counter() - t
+    t = time.perf_counter()
+    res = v.run(rp[n:], rq[n:], q[n:])
+    wp.synchronize_device(device)
+    batch_s = time.perf_counter() - t
+
+    k = min(args.cpu_grasps, n)
+    ref = Verifier(hand, hand_usd, obj_usd, asset, 1, VerifyConfig(mode="sequence", backend="mujoco_cpu"), "cpu")
+    ref.run(rp[n:n + 1], rq[n:n + 1], q[n:n + 1])  # warm-up
+    t = time.perf_counter()
+    ref_stable = []
+    for i in range(k):
+        ref_stable.append(bool(ref.run(rp[n + i:n + i + 1], rq[n + i:n + i + 1], q[n + i:n + i + 1])["stable"][0]))
+    cpu_s = (time.perf_counter() - t) / k
+    steps = cfg.close_steps + len(cfg.directions) * cfg.push_steps
+    worlds = v.worlds
+    return {"hand": name, "grasps": n, "worlds": worlds, "mode": args.mode, "build_s": build_s, "warmup_s": warm_s,
+            "batch_s": batch_s, "grasps_per_s": n / batch_s,
+            "world_substeps_per_s": worlds * steps * cfg.substeps / batch_s * (1 if args.mode == "sequence" else
+                                                                                (cfg.close_steps + cfg.push_steps) / steps),
+            "cpu_s_per_grasp": cpu_s, "cpu_grasps_per_s": 1.0 / cpu_s, "speedup": (n / batch_s) * cpu_s,
+            "stable": int(res["stable"].sum()), "functional": int(res["functional"].sum()), "success": int(res["success"].sum()),
+            "stable_agreement_with_cpu": float(np.mean(np.array(ref_stable) == res["stable"][:k])) if k else None,
+            "median_penetration_mm": float(np.median(res["penetration"]) * 1000)}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--hands", default="inspire,shadow")
+    ap.add_argument("--category", default="drill")
+    ap.add_argument("--grasps", type=int, default=4096, help="grasps per batch (worlds in sequence mode)")
+    ap.add_argument("--mode", choices=["sequence", "parallel"], default="sequence")
+    ap.add_argument("--cpu-grasps", type=int, default=8, help="grasps the per-grasp CPU MuJoCo reference is timed on")
+    ap.add_argument("--adapt-iterations", type=int, default=100)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+
+    from cordex_warp.warp_setup import init_warp
+
+    device = init_warp(args.device)
+    import warp as wp
+
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = [bench_hand(h, args, device, tmp) for h in args.hands.split(",")]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        commit = ""
+    dev = wp.get_device(device)
+    info = {"device": getattr(dev, "name", str(device)), "device_alias": str(device), "date": time.strftime("%Y-%m-%d"),
+            "commit": commit, "host": platform.node(), "cpu_count": os.cpu_count(), "rows": rows}
+    print(f"\ndevice {info['device']} ({device}), {args.category}, mode {args.mode}, commit {commit}")
+    print(f"{'hand':8s} {'grasps':>7s} {'batch s':>8s} {'grasps/s':>9s} {'Msubsteps/s':>11s} {'cpu s/grasp':>11s} "
+          f"{'cpu grasps/s':>12s} {'speedup':>8s} {'stable':>7s} {'success':>7s} {'agree':>6s}")
+    for r in rows:
+        agree = f"{r['stable_agreement_with_cpu']:.2f}" if r["stable_agreement_with_cpu"] is not None else "-"
+        print(f"{r['hand']:8s} {r['grasps']:7d} {r['batch_s']:8.2f} {r['grasps_per_s']:9.1f} {r['world_substeps_per_s'] / 1e6:11.3f} "
+              f"{r['cpu_s_per_grasp']:11.3f} {r['cpu_grasps_per_s']:12.2f} {r['speedup']:7.1f}x {r['stable']:7d} {r['success']:7d} {agree:>6s}")
+    print("speedup = batched grasps/s over one CPU MuJoCo process's grasps/s (one core)")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(info, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
