@@ -51,6 +51,9 @@ class AdaptConfig:
     init_candidates: int = 16  # starts tried per grasp; the one of lowest energy is optimised
     num_samples: int = 2048
     seed: int = 0
+    close_gap: float | None = 0.0005  # after optimising, close every finger until within this of the surface (None: off)
+    close_step: float = 0.005  # radians per closing step
+    close_steps: int = 160
     weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
     alpha: float = DEFAULT_ALPHA
 
@@ -259,12 +262,59 @@ class Adapter:
         else:
             for _ in range(cfg.iterations):
                 iteration()
+        if cfg.close_gap is not None and cfg.close_steps > 0:
+            t_close = time.perf_counter()
+            self.close_fingers(d)
+            self.timings["close_s"] = time.perf_counter() - t_close
         # final energy terms at the accepted state
         grasp_energy(m, d)
         full_joint_q(m.hand, d.fk)
         wp.synchronize_device(dev)
         self.timings["optimise_s"] = time.perf_counter() - t_opt
         return self._results(d, obj, e0, accepted.numpy())
+
+    def _closing_tables(self) -> dict:
+        """Which actuators move each geom (its link or an ancestor driven by them), and which actuators close."""
+        from .kernels.losses import GEOM_KINDS
+
+        h, dev = self.hand, self.device
+        moves = np.zeros((h.num_links, h.dof), np.int32)  # link moved by actuator
+        for link in range(1, h.num_links):
+            moves[link] = moves[h.link_parent[link]]
+            j = h.link_joint[link]
+            if j >= 0:
+                moves[link, h.joint_src[j]] = 1
+        geoms = h.geoms
+        pose = np.array([np.concatenate([g.pose.p, g.pose.q[1:], g.pose.q[:1]]) for g in geoms], np.float32)
+        size = np.array([list(g.size) + [0.0] * (3 - len(g.size)) for g in geoms], np.float32)
+        arr = lambda x, t: wp.array(x, dtype=t, device=dev)  # noqa: E731
+        return {"geoms": {"link": arr(np.array([g.link for g in geoms], np.int32), wp.int32),
+                          "kind": arr(np.array([GEOM_KINDS[g.kind] for g in geoms], np.int32), wp.int32),
+                          "pose": arr(pose, wp.transform), "size": arr(size, wp.vec3),
+                          "moved_by": arr(moves[[g.link for g in geoms]], wp.int32)},
+                "closes": arr((h.close_direction != 0).astype(np.int32), wp.int32),
+                "close_direction": arr(h.close_direction.astype(np.float32), float),
+                "lower": arr(h.lower.astype(np.float32), float), "upper": arr(h.upper.astype(np.float32), float)}
+
+    def close_fingers(self, d: EnergyData):
+        """Close the hand joint by joint: every closing actuator advances along its closing direction
+        until something it moves is within ``close_gap`` of the object.
+
+        The optimiser leaves fingers a few millimetres off the surface (the penetration term keeps
+        them clear); a grasp needs them touching. Links already touching or penetrating stay.
+        """
+        from .kernels.fk import forward_kinematics
+        from .kernels.proximity import actuator_clearance, advance_fingers
+
+        cfg = self.cfg
+        if not hasattr(self, "_close_tables"):
+            self._close_tables = self._closing_tables()
+        t = self._close_tables
+        for _ in range(cfg.close_steps):
+            forward_kinematics(self.model.hand, d.fk)
+            dist = actuator_clearance(self.objects.mesh_ids, t["geoms"], d.grasp_object, d.fk.link_pose, self.hand.dof)
+            advance_fingers(t, dist, cfg.close_step, cfg.close_gap, d.fk.q)
+        forward_kinematics(self.model.hand, d.fk)
 
     # ------------------------------------------------------------------ metrics
     def _results(self, d: EnergyData, obj, e0, accepted) -> dict:

@@ -4,14 +4,15 @@ Kernels over (world, sample): the closest approach of groups of hand collision p
 group per finger, and the whole hand) to sets of object surface samples (functional region,
 avoidance region, whole surface), with exact signed distances to capsules, boxes, spheres and
 cylinders. The verification stage reads these to decide functionality, avoidance contact and
-penetration. All poses are Newton body transforms (``wp.transform``: position, quaternion xyzw).
+penetration; and, for the adaptation stage, the clearance to an object mesh of what each
+actuator moves and a closing step that advances every actuator whose links do not yet touch. All poses are Newton body transforms (``wp.transform``: position, quaternion xyzw).
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-from .losses import GEOM_BOX, GEOM_CAPSULE, GEOM_CYLINDER, GEOM_SPHERE
+from .losses import GEOM_BOX, GEOM_CAPSULE, GEOM_CYLINDER, GEOM_SPHERE, signed_distance
 
 BIG = 1.0e6
 
@@ -110,3 +111,97 @@ def push_forces(bodies_per_world: int, object_body: int, force, body_f):
     """Write ``body_f``: the per-world force on each object's centre of mass, zero elsewhere."""
     wp.launch(_push_forces, dim=body_f.shape[0], inputs=[bodies_per_world, object_body, force], outputs=[body_f],
               device=body_f.device)
+
+
+# ----------------------------------------------------------------------------------- finger closing (adapt)
+CORE_POINTS = 14  # points per primitive: along a capsule's axis; a box's 8 corners and 6 face centres
+
+
+@wp.func
+def primitive_core_point(kind: int, size: wp.vec3, k: int):
+    """The k-th of CORE_POINTS points of a primitive's core (primitive frame) and the radius around it."""
+    p = wp.vec3(0.0, 0.0, 0.0)
+    r = float(0.0)
+    if kind == GEOM_CAPSULE or kind == GEOM_CYLINDER:
+        t = float(k) / float(CORE_POINTS - 1)
+        p = wp.vec3(0.0, 0.0, (2.0 * t - 1.0) * size[1])
+        r = size[0]
+    elif kind == GEOM_SPHERE:
+        r = size[0]
+    elif kind == GEOM_BOX:
+        if k < 8:
+            sx = float(1 - 2 * (k % 2))
+            sy = float(1 - 2 * ((k // 2) % 2))
+            sz = float(1 - 2 * (k // 4))
+            p = wp.vec3(sx * size[0], sy * size[1], sz * size[2])
+        else:
+            a = (k - 8) // 2
+            s = float(1 - 2 * ((k - 8) % 2))
+            if a == 0:
+                p = wp.vec3(s * size[0], 0.0, 0.0)
+            elif a == 1:
+                p = wp.vec3(0.0, s * size[1], 0.0)
+            else:
+                p = wp.vec3(0.0, 0.0, s * size[2])
+    return p, r
+
+
+@wp.kernel
+def _actuator_clearance(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),
+    geom_link: wp.array(dtype=wp.int32),
+    geom_kind: wp.array(dtype=wp.int32),
+    geom_pose: wp.array(dtype=wp.transform),
+    geom_size: wp.array(dtype=wp.vec3),
+    geom_moved_by: wp.array2d(dtype=wp.int32),  # (geom, actuator): 1 if the actuator moves the geom
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    link_pose: wp.array2d(dtype=wp.transform),
+    # Data out:
+    dist: wp.array2d(dtype=float),  # (grasp, actuator), initialised to BIG
+):
+    n, g, k = wp.tid()
+    p, r = primitive_core_point(geom_kind[g], geom_size[g], k)
+    X = wp.transform_multiply(link_pose[n, geom_link[g]], geom_pose[g])
+    d = signed_distance(mesh_ids[grasp_object[n]], wp.transform_point(X, p)) - r
+    for a in range(geom_moved_by.shape[1]):
+        if geom_moved_by[g, a] != 0:
+            wp.atomic_min(dist, n, a, d)
+
+
+@wp.kernel
+def _advance_fingers(
+    # Model:
+    closes: wp.array(dtype=wp.int32),  # 1 for actuators that close the hand
+    close_direction: wp.array(dtype=float),
+    lower: wp.array(dtype=float),
+    upper: wp.array(dtype=float),
+    step: float,
+    gap: float,
+    # Data in:
+    dist: wp.array2d(dtype=float),
+    # Data out:
+    q: wp.array2d(dtype=float),
+):
+    n, a = wp.tid()
+    if closes[a] != 0:
+        if dist[n, a] > gap:
+            q[n, a] = wp.clamp(q[n, a] + step * close_direction[a], lower[a], upper[a])
+
+
+def actuator_clearance(mesh_ids, geoms: dict, grasp_object, link_pose, num_actuators: int):
+    """(grasp, actuator) closest signed distance to the grasp's object mesh of the primitives each actuator moves."""
+    n, dev = link_pose.shape[0], link_pose.device
+    dist = wp.full((n, num_actuators), BIG, dtype=float, device=dev)
+    wp.launch(_actuator_clearance, dim=(n, geoms["link"].shape[0], CORE_POINTS),
+              inputs=[mesh_ids, geoms["link"], geoms["kind"], geoms["pose"], geoms["size"], geoms["moved_by"], grasp_object,
+                      link_pose], outputs=[dist], device=dev)
+    return dist
+
+
+def advance_fingers(tables: dict, dist, step: float, gap: float, q):
+    """One closing step: every closing actuator whose moved primitives are all farther than ``gap`` from the
+    object moves ``step`` along its closing direction (close-until-contact, joint by joint)."""
+    wp.launch(_advance_fingers, dim=q.shape, inputs=[tables["closes"], tables["close_direction"], tables["lower"],
+              tables["upper"], float(step), float(gap), dist], outputs=[q], device=q.device)
