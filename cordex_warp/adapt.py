@@ -53,7 +53,7 @@ class AdaptConfig:
     seed: int = 0
     close_gap: float | None = 0.0005  # after optimising, close every finger until within this of the surface (None: off)
     close_step: float = 0.005  # radians per closing step
-    close_steps: int = 160
+    close_steps: int | None = None  # None: enough to sweep the widest closing range
     weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
     alpha: float = DEFAULT_ALPHA
 
@@ -262,7 +262,7 @@ class Adapter:
         else:
             for _ in range(cfg.iterations):
                 iteration()
-        if cfg.close_gap is not None and cfg.close_steps > 0:
+        if cfg.close_gap is not None and (cfg.close_steps is None or cfg.close_steps > 0):
             t_close = time.perf_counter()
             self.close_fingers(d)
             self.timings["close_s"] = time.perf_counter() - t_close
@@ -310,7 +310,13 @@ class Adapter:
         if not hasattr(self, "_close_tables"):
             self._close_tables = self._closing_tables()
         t = self._close_tables
-        for _ in range(cfg.close_steps):
+        h = self.hand
+        steps = cfg.close_steps
+        if steps is None:
+            closing = h.close_direction != 0
+            span = (h.upper - h.lower)[closing] / np.abs(h.close_direction[closing]) if closing.any() else np.zeros(1)
+            steps = int(np.ceil(span.max() / cfg.close_step)) + 1
+        for _ in range(steps):
             forward_kinematics(self.model.hand, d.fk)
             dist = actuator_clearance(self.objects.mesh_ids, t["geoms"], d.grasp_object, d.fk.link_pose, self.hand.dof)
             advance_fingers(t, dist, cfg.close_step, cfg.close_gap, d.fk.q)

@@ -242,3 +242,31 @@ def test_cli_contacts_and_adapt(tmp_path):
     assert s["grasps"] == 2 and {"contact_distance_mm", "penetration_mm", "out"} <= set(s)
     res = r.invoke(main, ["adapt", "--hand", "shadow", "--object", obj, "--contacts", con, "--num", "0", "--out", str(tmp_path / "x.npz")])
     assert res.exit_code == 2 and "--num" in res.stderr
+
+
+def test_closing_brings_every_closing_joint_to_contact_or_its_limit(hands):
+    """After optimising, each closing actuator advanced until what it moves touches (analytic box oracle)."""
+    from test_verify import hand_box_clearance
+
+    h = hands["inspire"]
+    cfg = AdaptConfig(num_samples=256, iterations=30, seed=3)
+    r = Adapter(h, [box_asset()], [pinch_contacts()], "cpu", cfg).run(4)
+    half = np.array([0.025, 0.025, 0.06])
+    moved = {a: {l for l in range(h.num_links) if any(h.link_joint[k] >= 0 and h.joint_src[h.link_joint[k]] == a
+                                                     for k in _chain(h, l))} for a in range(h.dof)}
+    checked = 0
+    for i in range(4):
+        for a in np.nonzero(h.close_direction)[0]:
+            at_limit = r["q"][i, a] >= h.upper[a] - 1e-5
+            c = hand_box_clearance(h, r["root_pos"][i], r["root_quat"][i], r["q"][i], moved[a], np.zeros(3), half)
+            assert at_limit or c < cfg.close_gap + 1.5e-3, (i, a, c)
+            checked += not at_limit
+    assert checked > 0
+
+
+def _chain(h, link):
+    out = []
+    while link > 0:
+        out.append(link)
+        link = int(h.link_parent[link])
+    return out
