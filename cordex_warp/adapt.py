@@ -275,7 +275,7 @@ class Adapter:
 
     def _closing_tables(self) -> dict:
         """Which actuators move each geom (its link or an ancestor driven by them), and which actuators close."""
-        from .kernels.losses import GEOM_KINDS
+        from .kernels.losses import geom_arrays
 
         h, dev = self.hand, self.device
         moves = np.zeros((h.num_links, h.dof), np.int32)  # link moved by actuator
@@ -284,14 +284,9 @@ class Adapter:
             j = h.link_joint[link]
             if j >= 0:
                 moves[link, h.joint_src[j]] = 1
-        geoms = h.geoms
-        pose = np.array([np.concatenate([g.pose.p, g.pose.q[1:], g.pose.q[:1]]) for g in geoms], np.float32)
-        size = np.array([list(g.size) + [0.0] * (3 - len(g.size)) for g in geoms], np.float32)
         arr = lambda x, t: wp.array(x, dtype=t, device=dev)  # noqa: E731
-        return {"geoms": {"link": arr(np.array([g.link for g in geoms], np.int32), wp.int32),
-                          "kind": arr(np.array([GEOM_KINDS[g.kind] for g in geoms], np.int32), wp.int32),
-                          "pose": arr(pose, wp.transform), "size": arr(size, wp.vec3),
-                          "moved_by": arr(moves[[g.link for g in geoms]], wp.int32)},
+        geoms = dict(geom_arrays(h.geoms, dev), moved_by=arr(moves[[g.link for g in h.geoms]], wp.int32))
+        return {"geoms": geoms,
                 "closes": arr((h.close_direction != 0).astype(np.int32), wp.int32),
                 "close_direction": arr(h.close_direction.astype(np.float32), float),
                 "lower": arr(h.lower.astype(np.float32), float), "upper": arr(h.upper.astype(np.float32), float)}

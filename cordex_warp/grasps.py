@@ -33,6 +33,7 @@ import os
 import numpy as np
 
 from .errors import CordexError
+from .npz_io import atomic_savez, load_npz_with_meta
 
 FORMAT, VERSION = "cordex-grasps", 1
 ARRAYS = ("root_pos", "root_quat", "q", "q_full", "object_index", "hand_point", "object_candidate", "terms", "energy",
@@ -57,29 +58,12 @@ def save_grasps(path: str, meta: dict, arrays: dict):
     meta = dict(meta, format=FORMAT, version=VERSION)
     meta["objects"] = [dict(o, path=os.path.relpath(os.path.abspath(o["path"]), folder) if o.get("path") else None)
                        for o in meta.get("objects", [])]
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp{os.getpid()}.npz")
-    try:
-        np.savez(tmp, meta=np.array(json.dumps(meta)), **{k: np.asarray(arrays[k]) for k in ARRAYS})
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    atomic_savez(path, meta=np.array(json.dumps(meta)), **{k: np.asarray(arrays[k]) for k in ARRAYS})
 
 
 def load_grasps(path: str) -> tuple[dict, dict]:
     """(meta, arrays) of a grasp set; object paths in meta are made absolute."""
-    if not os.path.isfile(path):
-        raise CordexError(path, "no such file")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
-            arrays = {k: z[k] for k in ARRAYS}
-    except (OSError, ValueError, KeyError) as e:
-        raise CordexError(path, f"not a readable grasp set ({e})") from None
-    if meta.get("format") != FORMAT:
-        raise CordexError(path, "not a cordex grasp set")
-    if int(meta.get("version", 0)) > VERSION:
-        raise CordexError(path, f"grasp set version {meta.get('version')} is newer than this cordex ({VERSION})")
+    meta, arrays = load_npz_with_meta(path, ARRAYS, FORMAT, VERSION, "grasp set")
     folder = os.path.dirname(os.path.abspath(path))
     for o in meta.get("objects", []):
         if o.get("path") and not os.path.isabs(o["path"]):

@@ -22,3 +22,24 @@ def atomic_savez(path: str, compressed: bool = False, **arrays):
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def load_npz_with_meta(path: str, keys, fmt: str, version: int, what: str) -> tuple[dict, dict]:
+    """(meta, arrays) of a framework ``.npz`` (a JSON ``meta`` plus ``keys``), checked for format and version."""
+    import json
+
+    from .errors import CordexError
+
+    if not os.path.isfile(path):
+        raise CordexError(path, "no such file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            arrays = {k: z[k] for k in keys}
+    except (OSError, ValueError, KeyError) as e:
+        raise CordexError(path, f"not a readable {what} ({str(e).splitlines()[0][:160]})") from None
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
+        raise CordexError(path, f"not a cordex {what}")
+    if int(meta.get("version", 0)) > version:
+        raise CordexError(path, f"{what} version {meta.get('version')} is newer than this cordex ({version})")
+    return meta, arrays

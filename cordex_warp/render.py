@@ -22,6 +22,7 @@ import numpy as np
 import warp as wp
 
 from .errors import CordexError
+from .npz_io import atomic_savez
 from .kernels.raycast import _backproject, _depth_noise, _raycast, _sample_valid
 from .transforms import mat_to_quat, wxyz_to_xyzw
 
@@ -357,9 +358,7 @@ def render_dataset(job: RenderJob, out: str, device=None, progress=None) -> dict
             "cam_pose": views.cam_pose.astype(np.float64), "object_index": np.array([i[0][0] for i in views.instances], np.int32),
             "object_pose": np.array([i[0][1] for i in views.instances], np.float64), "points": pts.astype(np.float32),
         }
-        tmp = os.path.join(out, f".{name}.tmp{os.getpid()}.npz")
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, os.path.join(out, name))
+        atomic_savez(os.path.join(out, name), compressed=True, **arrays)
         manifest["shards"].append({"file": name, "first_view": v0, "views": v1 - v0})
         manifest["shards"].sort(key=lambda x: x["first_view"])
         from .hands.formats import write_text_atomic

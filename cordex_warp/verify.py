@@ -47,7 +47,7 @@ import numpy as np
 import warp as wp
 
 from .errors import CordexError
-from .npz_io import atomic_savez
+from .npz_io import atomic_savez, load_npz_with_meta
 
 FORMAT, VERSION = "cordex-verify", 1
 DIRECTIONS = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
@@ -254,16 +254,14 @@ class Verifier:
                        template_q=np.array(tb.joint_q, np.float64))
 
     def _geom_tables(self) -> dict:
-        from .kernels.losses import GEOM_KINDS
+        from .kernels.losses import geom_arrays
 
         h, dev = self.hand, self.device
         fl = _finger_links(h)
         group = [next((f for f, links in enumerate(fl) if g.link in links), -1) for g in h.geoms]
-        pose = np.array([np.concatenate([g.pose.p, g.pose.q[1:], g.pose.q[:1]]) for g in h.geoms], np.float32)
-        size = np.array([list(g.size) + [0.0] * (3 - len(g.size)) for g in h.geoms], np.float32)
+        ga = geom_arrays(h.geoms, dev)
         return {"body": wp.array(self.tables.link_body[[g.link for g in h.geoms]], dtype=wp.int32, device=dev),
-                "kind": wp.array(np.array([GEOM_KINDS[g.kind] for g in h.geoms], np.int32), dtype=wp.int32, device=dev),
-                "pose": wp.array(pose, dtype=wp.transform, device=dev), "size": wp.array(size, dtype=wp.vec3, device=dev),
+                "kind": ga["kind"], "pose": ga["pose"], "size": ga["size"],
                 "group": wp.array(np.array(group, np.int32), dtype=wp.int32, device=dev), "num_groups": len(h.fingers)}
 
     # ---------------------------------------------------------------- stepping
@@ -649,17 +647,7 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
 
 def load_results(path: str) -> tuple[dict, dict]:
     """(meta, arrays) of a verification results file."""
-    if not os.path.isfile(path):
-        raise CordexError(path, "no such file")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
-            arrays = {k: z[k] for k in RESULT_ARRAYS}
-    except (OSError, ValueError, KeyError) as e:
-        raise CordexError(path, f"not readable verification results ({e})") from None
-    if meta.get("format") != FORMAT:
-        raise CordexError(path, "not cordex verification results")
-    return meta, arrays
+    return load_npz_with_meta(path, RESULT_ARRAYS, FORMAT, VERSION, "verification results")
 
 
 __all__ = ["VerifyConfig", "Verifier", "verify_grasp_set", "load_results", "DIRECTIONS"]

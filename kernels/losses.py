@@ -241,6 +241,15 @@ def _total(
     total[n] = e
 
 
+def geom_arrays(geoms, device) -> dict:
+    """Device tables of a hand's collision primitives: link, kind, pose in the link (transform), size (vec3)."""
+    pose = np.array([np.concatenate([g.pose.p, g.pose.q[1:], g.pose.q[:1]]) for g in geoms], np.float32).reshape(-1, 7)
+    size = np.array([list(g.size) + [0.0] * (3 - len(g.size)) for g in geoms], np.float32).reshape(-1, 3)
+    return {"link": wp.array(np.array([g.link for g in geoms], np.int32), dtype=wp.int32, device=device),
+            "kind": wp.array(np.array([GEOM_KINDS[g.kind] for g in geoms], np.int32), dtype=wp.int32, device=device),
+            "pose": wp.array(pose, dtype=wp.transform, device=device), "size": wp.array(size, dtype=wp.vec3, device=device)}
+
+
 @dataclass
 class EnergyModel:
     """Static tables for the energy: hand geometry, candidate sets, object batch, weights."""
@@ -268,17 +277,12 @@ class EnergyModel:
     def build(hand_model, hand: HandArrays, objects, cand_pos: np.ndarray, cand_normal: np.ndarray,
               weights: dict, alpha: float) -> "EnergyModel":
         dev = hand.device
-        geoms = hand_model.geoms
-        pose = np.array([np.concatenate([g.pose.p, g.pose.q[1:], g.pose.q[:1]]) for g in geoms], np.float32)
-        size = np.array([list(g.size) + [0.0] * (3 - len(g.size)) for g in geoms], np.float32)
+        ga = geom_arrays(hand_model.geoms, dev)
         sl_aux, sl_sph = hand.point_slices["aux"], hand.point_slices["sphere"]
         pairs = hand_model.self_collision_pairs + sl_sph.start
         return EnergyModel(
             hand=hand, objects=objects, num_fingers=len(hand_model.fingers),
-            geom_link=wp.array(np.array([g.link for g in geoms], np.int32), dtype=wp.int32, device=dev),
-            geom_kind=wp.array(np.array([GEOM_KINDS[g.kind] for g in geoms], np.int32), dtype=wp.int32, device=dev),
-            geom_pose=wp.array(pose, dtype=wp.transform, device=dev),
-            geom_size=wp.array(size, dtype=wp.vec3, device=dev),
+            geom_link=ga["link"], geom_kind=ga["kind"], geom_pose=ga["pose"], geom_size=ga["size"],
             lower=wp.array(hand_model.lower.astype(np.float32), dtype=float, device=dev),
             upper=wp.array(hand_model.upper.astype(np.float32), dtype=float, device=dev),
             pairs=wp.array(pairs.astype(np.int32).reshape(-1, 2), dtype=wp.vec2i, device=dev),
