@@ -8,7 +8,8 @@ of --category; then the same verification protocol (D(R,O)'s defaults, ``VerifyC
 (a) batched: one Newton model of --grasps worlds, SolverMuJoCo on MuJoCo Warp with Newton's
 collision pipeline, the step captured as a CUDA graph, timed on a second batch after a warm-up
 batch (so compilation and capture are excluded), and (b) the per-grasp reference: the same
-protocol, one grasp at a time, on MuJoCo's C backend (``use_mujoco_cpu``, its own collision),
+protocol, one grasp at a time, on MuJoCo's C backend (``use_mujoco_cpu``, its own collision;
+Newton's state on the same device, copied to MuJoCo every step),
 what CPU pipelines such as DexGraspBench run per worker process. Both run in this process;
 the reference is timed on --cpu-grasps grasps. Prints a table and writes JSON (--out).
 Counting the work: 700 steps x 2 substeps per grasp (sequence mode).
@@ -66,7 +67,9 @@ def bench_hand(name, args, device, tmp):
     batch_s = time.perf_counter() - t
 
     k = min(args.cpu_grasps, n)
-    ref = Verifier(hand, hand_usd, obj_usd, asset, 1, VerifyConfig(mode="sequence", backend="mujoco_cpu"), "cpu")
+    # MuJoCo C steps on the host; Newton's model and state stay on the benchmark's device (a GPU
+    # machine's Warp may have no CPU compiler), which adds a small host-device copy per step
+    ref = Verifier(hand, hand_usd, obj_usd, asset, 1, VerifyConfig(mode="sequence", backend="mujoco_cpu"), device)
     ref.run(rp[n:n + 1], rq[n:n + 1], q[n:n + 1])  # warm-up
     t = time.perf_counter()
     ref_stable = []
