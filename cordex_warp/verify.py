@@ -280,7 +280,7 @@ class Verifier:
             s[0].assign(s[1])
 
     def _steps(self, k: int, on_step=None):
-        if self._graph is None and self.device.is_cuda and on_step is None:
+        if self._graph is None and self.device.is_cuda and on_step is None and self.pipeline is not None:
             with wp.ScopedCapture(device=self.device) as cap:
                 self._step()
             self._graph = cap.graph
