@@ -172,6 +172,29 @@ def _object_in_hand_terms(
 
 
 @wp.kernel
+def _sphere_inside(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),
+    sphere_start: int,
+    point_radius: wp.array(dtype=float),
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    point_pos_detached: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    sphere_sign: wp.array2d(dtype=float),  # -1 centre inside, +1 outside, 0 sphere clear of the object
+):
+    n, i = wp.tid()
+    p = sphere_start + i
+    q = wp.mesh_query_point_sign_winding_number(mesh_ids[grasp_object[n]], point_pos_detached[n, p], MAX_QUERY, 2.0, 0.5)
+    s = float(0.0)
+    if q.result:
+        c = wp.mesh_eval_position(mesh_ids[grasp_object[n]], q.face, q.u, q.v)
+        if point_radius[p] - q.sign * wp.length(point_pos_detached[n, p] - c) > 0.0:
+            s = q.sign
+    sphere_sign[n, i] = s
+
+
+@wp.kernel
 def _hand_in_object_terms(
     # Model:
     mesh_ids: wp.array(dtype=wp.uint64),
@@ -180,14 +203,19 @@ def _hand_in_object_terms(
     # Data in:
     grasp_object: wp.array(dtype=wp.int32),
     point_pos: wp.array2d(dtype=wp.vec3),
+    sphere_sign: wp.array2d(dtype=float),
     # Data out:
     terms: wp.array2d(dtype=float),
 ):
+    # the sign comes from the (expensive, non-differentiable) winding-number test of _sphere_inside;
+    # only penetrating spheres query the closest point again, differentiably and without the sign
     n, i = wp.tid()
-    p = sphere_start + i
-    depth = point_radius[p] - signed_distance(mesh_ids[grasp_object[n]], point_pos[n, p])
-    if depth > 0.0:
-        wp.atomic_add(terms, n, T_PEN, depth)
+    sign = sphere_sign[n, i]
+    if sign != 0.0:
+        p = sphere_start + i
+        depth = point_radius[p] - sign * surface_distance(mesh_ids[grasp_object[n]], point_pos[n, p])
+        if depth > 0.0:
+            wp.atomic_add(terms, n, T_PEN, depth)
 
 
 @wp.kernel
@@ -306,6 +334,7 @@ class EnergyData:
     total: wp.array  # (N,)
     link_pose_detached: wp.array  # (N, L) copies without gradient, for cheap inside/outside tests
     point_pos_detached: wp.array  # (N, P)
+    sphere_sign: wp.array  # (N, spheres): -1 inside, +1 outside, 0 clear (from the detached copy)
 
     @staticmethod
     def zeros(m: EnergyModel, n: int, requires_grad: bool = True) -> "EnergyData":
@@ -319,6 +348,7 @@ class EnergyData:
             total=wp.zeros(n, dtype=float, device=dev, requires_grad=requires_grad),
             link_pose_detached=wp.zeros((n, m.hand.num_links), dtype=wp.transform, device=dev),
             point_pos_detached=wp.zeros((n, m.hand.num_points), dtype=wp.vec3, device=dev),
+            sphere_sign=wp.zeros((n, max(1, m.num_spheres)), dtype=float, device=dev),
         )
 
 
@@ -354,8 +384,10 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
     n, dev, o = d.fk.num_grasps, m.hand.device, m.objects
     d.terms.zero_()
     forward_kinematics(m.hand, d.fk)
-    wp.launch(_detach_transforms, dim=d.fk.link_pose.shape, inputs=[d.fk.link_pose], outputs=[d.link_pose_detached], device=dev)
-    wp.launch(_detach_vec3, dim=d.fk.point_pos.shape, inputs=[d.fk.point_pos], outputs=[d.point_pos_detached], device=dev)
+    wp.launch(_detach_transforms, dim=d.fk.link_pose.shape, inputs=[d.fk.link_pose], outputs=[d.link_pose_detached], device=dev,
+              record_tape=False)
+    wp.launch(_detach_vec3, dim=d.fk.point_pos.shape, inputs=[d.fk.point_pos], outputs=[d.point_pos_detached], device=dev,
+              record_tape=False)
     wp.launch(_contact_terms, dim=(n, m.num_fingers),
               inputs=[o.mesh_ids, m.cand_pos, m.cand_normal, m.alpha, d.grasp_object, d.hand_sel, d.obj_sel,
                       d.fk.point_pos, d.fk.point_normal], outputs=[d.terms], device=dev)
@@ -367,8 +399,12 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
               inputs=[m.geom_link, m.geom_kind, m.geom_pose, m.geom_size, m.geom_link.shape[0], o.samples,
                       d.grasp_object, d.fk.link_pose, d.link_pose_detached], outputs=[d.terms], device=dev)
     if m.num_spheres:
+        wp.launch(_sphere_inside, dim=(n, m.num_spheres),
+                  inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, d.point_pos_detached],
+                  outputs=[d.sphere_sign], device=dev, record_tape=False)  # no adjoint: its inputs are detached
         wp.launch(_hand_in_object_terms, dim=(n, m.num_spheres),
-                  inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, d.fk.point_pos], outputs=[d.terms], device=dev)
+                  inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, d.fk.point_pos, d.sphere_sign],
+                  outputs=[d.terms], device=dev)
     if m.pairs.shape[0]:
         wp.launch(_self_penetration_terms, dim=(n, m.pairs.shape[0]),
                   inputs=[m.pairs, m.hand.point_radius, d.fk.point_pos, d.point_pos_detached], outputs=[d.terms], device=dev)
