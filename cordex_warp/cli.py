@@ -382,12 +382,14 @@ def verify_cmd(grasps, out, device, batch, hand, mode, epsilon, max_displacement
 @click.option("--fov", default=45.0, show_default=True, help="Vertical field of view, degrees.")
 @click.option("--noise", type=click.Choice(["none", "stereo", "tof"]), default="none", show_default=True, help="Depth noise model.")
 @click.option("--points", default=4096, show_default=True, help="Object points sampled per view.")
+@click.option("--sampling", type=click.Choice(["random", "fps"]), default="random", show_default=True,
+              help="How the points are picked from the object pixels (both on the device).")
 @click.option("--shard-size", default=64, show_default=True)
 @click.option("--seed", default=0, show_default=True)
 @click.option("--device", default=None)
 @click.option("--out", required=True, help="Dataset folder (manifest.json + shard_*.npz).")
 @json_option
-def render_cmd(objects, views, mode, width, height, fov, noise, points, shard_size, seed, device, out, as_json):
+def render_cmd(objects, views, mode, width, height, fov, noise, points, sampling, shard_size, seed, device, out, as_json):
     """Render RGB-D views (depth, RGB, part masks, normals, point samples) into a resumable dataset."""
     from .render import RenderJob, render_dataset
 
@@ -405,7 +407,7 @@ def render_cmd(objects, views, mode, width, height, fov, noise, points, shard_si
         if not as_json:
             click.echo(f"  shard {k}/{n}  {rate:.1f} images/s", err=True)
 
-    job = RenderJob(paths, views, width, height, fov, mode, noise, shard_size, points, seed)
+    job = RenderJob(paths, views, width, height, fov, mode, noise, shard_size, points, seed, sampling=sampling)
     s = render_dataset(job, out, device=device, progress=progress)
     _emit(as_json, s, f"{s['views']} views of {len(paths)} objects in {out} ({s['rendered']} rendered, {s['kept']} kept; "
                       f"{s['images_per_s']} images/s on {s['device']})")

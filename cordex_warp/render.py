@@ -259,16 +259,27 @@ class Renderer:
         wp.launch(_backproject, dim=d.shape, inputs=[out["_cam_pose"], out["_intrinsics"], d], outputs=[pc, pw], device=self.device)
         return pc, pw
 
-    def sample_points(self, out: dict, count: int, seed: int = 0, min_mask: int = 1, frame: str = "camera") -> np.ndarray:
-        """``count`` random valid pixels per view (on device), as points (V, count, 3); NaN where a
-        view has fewer valid pixels than tries found."""
+    def sample_points(self, out: dict, count: int, seed: int = 0, min_mask: int = 1, frame: str = "camera",
+                      method: str = "random") -> np.ndarray:
+        """``count`` valid pixels per view chosen on device, as points (V, count, 3): ``random``
+        (rejection sampling; NaN where a view has fewer valid pixels than tries found) or ``fps``
+        (farthest-point sampling from a random valid pixel; a view with fewer valid pixels than
+        ``count`` repeats points, one without any gets NaN)."""
+        from .kernels.raycast import farthest_pixels
+
+        if method not in ("random", "fps"):
+            raise CordexError(f"sampling method '{method}'", "choose random or fps")
         pc, pw = self.backproject(out)
         V = out["depth"].shape[0]
         idx = wp.zeros((V, count), dtype=wp.int32, device=self.device)
-        wp.launch(_sample_valid, dim=(V, count), inputs=[int(seed), 256, out["depth"], out["mask"], int(min_mask)], outputs=[idx],
-                  device=self.device)
+        wp.launch(_sample_valid, dim=(V, count if method == "random" else 1),
+                  inputs=[int(seed), 256, out["depth"], out["mask"], int(min_mask)], outputs=[idx], device=self.device)
+        src = pc if frame == "camera" else pw
+        if method == "fps":
+            start = wp.clone(idx)
+            farthest_pixels(src, out["depth"], out["mask"], min_mask, start, count, idx)
         i = idx.numpy()
-        pts = (pc if frame == "camera" else pw).numpy().reshape(V, -1, 3)
+        pts = src.numpy().reshape(V, -1, 3)
         res = np.take_along_axis(pts, np.maximum(i, 0)[..., None], axis=1)
         res[i < 0] = np.nan
         return res
@@ -293,6 +304,7 @@ class RenderJob:
     shard_size: int = 64
     points: int = 4096
     seed: int = 0
+    sampling: str = "random"  # "random" or "fps" (farthest-point), both on the device
     extra: dict = field(default_factory=dict)
 
 
@@ -317,6 +329,8 @@ def render_dataset(job: RenderJob, out: str, device=None, progress=None) -> dict
         raise CordexError(f"--views {job.views_per_object}", "must be >= 1")
     if job.mode not in ("sphere", "cube"):
         raise CordexError(f"--mode {job.mode}", "choose sphere or cube")
+    if job.sampling not in ("random", "fps"):
+        raise CordexError(f"--sampling {job.sampling}", "choose random or fps")
     noise = DepthNoise.preset(job.noise)
     assets = [read_object_usd(p) for p in job.objects]
     os.makedirs(out, exist_ok=True)
@@ -347,7 +361,7 @@ def render_dataset(job: RenderJob, out: str, device=None, progress=None) -> dict
         views = _job_views(job, assets, v0, v1)
         t = time.perf_counter()
         res = renderer.render(views, noise, seed=job.seed * 1000003 + s)
-        pts = renderer.sample_points(res, job.points, seed=job.seed + s)
+        pts = renderer.sample_points(res, job.points, seed=job.seed + s, method=job.sampling)
         wp.synchronize_device(renderer.device)
         t_render += time.perf_counter() - t
         rendered += v1 - v0

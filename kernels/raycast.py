@@ -203,3 +203,93 @@ def _sample_valid(
         if found < 0 and depth[v, y, x] > 0.0 and pixel_mask[v, y, x] >= min_mask:
             found = p
     index[v, s] = found
+
+
+# ----------------------------------------------------------------------------------- farthest-point sampling
+@wp.kernel
+def _fps_init(
+    # Data in:
+    depth: wp.array3d(dtype=float),
+    pixel_mask: wp.array3d(dtype=wp.int32),
+    min_mask: int,
+    start: wp.array2d(dtype=wp.int32),  # (V, >=1): the first sample of each view (a valid pixel or -1)
+    # Data out:
+    dist: wp.array2d(dtype=float),  # (V, H*W): squared distance to the chosen set; -1 for invalid pixels
+    last: wp.array(dtype=wp.int32),
+):
+    v, y, x = wp.tid()
+    W = depth.shape[2]
+    ok = depth[v, y, x] > 0.0 and pixel_mask[v, y, x] >= min_mask
+    dist[v, y * W + x] = wp.where(ok, 1.0e30, -1.0)
+    if y == 0 and x == 0:
+        last[v] = start[v, 0]
+
+
+@wp.kernel
+def _fps_update(
+    # Data in:
+    points: wp.array2d(dtype=wp.vec3),  # (V, H*W)
+    last: wp.array(dtype=wp.int32),
+    # Data out:
+    dist: wp.array2d(dtype=float),
+    best: wp.array(dtype=float),
+):
+    v, p = wp.tid()
+    l = last[v]
+    if l >= 0 and dist[v, p] >= 0.0:
+        e = points[v, p] - points[v, l]
+        nd = wp.min(dist[v, p], wp.dot(e, e))
+        dist[v, p] = nd
+        wp.atomic_max(best, v, nd)
+
+
+@wp.kernel
+def _fps_pick(
+    # Data in:
+    dist: wp.array2d(dtype=float),
+    best: wp.array(dtype=float),
+    # Data out:
+    pick: wp.array(dtype=wp.int32),
+):
+    v, p = wp.tid()
+    if best[v] >= 0.0 and dist[v, p] == best[v]:
+        wp.atomic_min(pick, v, p)  # ties: the smallest pixel index, as numpy.argmax
+
+
+@wp.kernel
+def _fps_store(
+    k: int,
+    # Data out:
+    pick: wp.array(dtype=wp.int32),
+    best: wp.array(dtype=float),
+    last: wp.array(dtype=wp.int32),
+    index: wp.array2d(dtype=wp.int32),
+):
+    v = wp.tid()
+    c = pick[v]
+    if c == 2147483647:
+        c = -1
+    if k == 0:
+        c = last[v]
+    index[v, k] = c
+    last[v] = c
+    pick[v] = 2147483647
+    best[v] = -1.0
+
+
+def farthest_pixels(points, depth, pixel_mask, min_mask: int, start, count: int, index):
+    """Farthest-point sampling over each view's valid pixels, on device: ``index`` (V, count) pixel
+    indices (row-major), starting from ``start[:, 0]``; -1 where a view has no valid pixel."""
+    V, H, W = depth.shape
+    dev = depth.device
+    pts = points.reshape((V, H * W))
+    dist = wp.empty((V, H * W), dtype=float, device=dev)
+    last = wp.empty(V, dtype=wp.int32, device=dev)
+    best = wp.full(V, -1.0, dtype=float, device=dev)
+    pick = wp.full(V, 2147483647, dtype=wp.int32, device=dev)
+    wp.launch(_fps_init, dim=(V, H, W), inputs=[depth, pixel_mask, int(min_mask), start], outputs=[dist, last], device=dev)
+    wp.launch(_fps_store, dim=V, inputs=[0], outputs=[pick, best, last, index], device=dev)
+    for k in range(1, count):
+        wp.launch(_fps_update, dim=(V, H * W), inputs=[pts, last], outputs=[dist, best], device=dev)
+        wp.launch(_fps_pick, dim=(V, H * W), inputs=[dist, best], outputs=[pick], device=dev)
+        wp.launch(_fps_store, dim=V, inputs=[k], outputs=[pick, best, last, index], device=dev)

@@ -140,6 +140,19 @@ def test_backprojection_reprojects_and_lies_on_the_surface():
         np.testing.assert_allclose(out["obj_coords"].numpy()[v][valid], pw[v][valid], atol=1e-5)
     pts = r.sample_points(out, 256, seed=3, frame="world")
     assert pts.shape == (2, 256, 3) and not np.isnan(pts).any()
+    # farthest-point sampling on device: the same picks as the host reference from the same start
+    from cordex_warp.geometry import farthest_point_sampling
+
+    fps = r.sample_points(out, 64, seed=3, frame="world", method="fps")
+    for v in range(2):
+        valid = pw[v][depth[v] > 0].astype(np.float32)
+        start = int(np.nonzero(np.all(valid == fps[v, 0].astype(np.float32), axis=1))[0][0])
+        host = valid[farthest_point_sampling(valid, 64, start)]
+        same = (np.linalg.norm(host[:, None] - fps[v][None], axis=-1) < 1e-6).any(1).mean()
+        assert same > 0.9, same
+        # coverage: every valid point is close to the sample set, as close as the host's picks make it
+        cover = lambda s: np.sqrt(((valid[:, None] - s[None]) ** 2).sum(-1).min(1)).max()  # noqa: E731
+        assert cover(fps[v]) <= cover(host) * 1.05 + 1e-6
 
 
 def test_noise_model():
