@@ -122,6 +122,11 @@ def test_depth_and_part_masks_match_trimesh_on_generated_objects(category):
     assert 3 in seen or category == "syringe"  # (a 0.4 mm needle covers no pixel centre at this size)
 
 
+def _coverage(points, samples):
+    """Largest distance from a point to its nearest sample."""
+    return np.sqrt(((points[:, None] - samples[None]) ** 2).sum(-1).min(1)).max()
+
+
 def test_backprojection_reprojects_and_lies_on_the_surface():
     a = generate_object("hammer", 0, 0)
     vb = sphere_views(0, 0.6, 2, W, H, 45.0)
@@ -151,8 +156,7 @@ def test_backprojection_reprojects_and_lies_on_the_surface():
         same = (np.linalg.norm(host[:, None] - fps[v][None], axis=-1) < 1e-6).any(1).mean()
         assert same > 0.9, same
         # coverage: every valid point is close to the sample set, as close as the host's picks make it
-        cover = lambda s: np.sqrt(((valid[:, None] - s[None]) ** 2).sum(-1).min(1)).max()  # noqa: E731
-        assert cover(fps[v]) <= cover(host) * 1.05 + 1e-6
+        assert _coverage(valid, fps[v]) <= _coverage(valid, host) * 1.05 + 1e-6
 
 
 def test_noise_model():
