@@ -330,14 +330,15 @@ def adapt_cmd(hand, objects, contacts, num, iterations, seed, samples, device, a
 @click.option("--epsilon", default=0.001, show_default=True, help="Functional tolerance, m.")
 @click.option("--max-displacement", default=0.02, show_default=True, help="Stability threshold, m.")
 @click.option("--max-rotation", default=None, type=float, help="Optional rotation threshold, degrees.")
+@click.option("--max-penetration", default=None, type=float, help="Optional initial-penetration threshold, m.")
 @click.option("--force-scale", default=0.5, show_default=True, help="Push force in N per kg of object mass.")
 @click.option("--close-steps", default=100, show_default=True)
 @click.option("--push-steps", default=100, show_default=True)
 @click.option("--record", default=None, help="Grasp indices to record for playback, comma-separated.")
 @click.option("--restart", is_flag=True, help="Discard the finished batches of an earlier run with other settings.")
 @json_option
-def verify_cmd(grasps, out, device, batch, hand, mode, epsilon, max_displacement, max_rotation, force_scale, close_steps,
-               push_steps, record, restart, as_json):
+def verify_cmd(grasps, out, device, batch, hand, mode, epsilon, max_displacement, max_rotation, max_penetration, force_scale,
+               close_steps, push_steps, record, restart, as_json):
     """Verify a grasp set in a batched Newton simulation: six pushes, functional and avoidance checks."""
     from .verify import VerifyConfig, verify_grasp_set
 
@@ -346,7 +347,7 @@ def verify_cmd(grasps, out, device, batch, hand, mode, epsilon, max_displacement
     except ValueError:
         raise CordexError(f"--record {record}", "expected comma-separated grasp indices") from None
     cfg = VerifyConfig(mode=mode, functional_epsilon=epsilon, max_displacement=max_displacement,
-                       max_rotation_deg=max_rotation, force_scale=force_scale, close_steps=close_steps,
+                       max_rotation_deg=max_rotation, max_penetration=max_penetration, force_scale=force_scale, close_steps=close_steps,
                        push_steps=push_steps)
     t0 = time.perf_counter()
 

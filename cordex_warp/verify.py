@@ -19,8 +19,9 @@ stays under 2 cm in every direction (rotation reported, optional threshold). Fun
 designated finger (its distal and middle links) is within ``functional_epsilon`` (1 mm) of the
 functional region after closing. Avoidance contact if any hand primitive comes within
 ``avoid_margin`` (1 mm) of an avoidance region after closing or after any push. Success =
-stable and functional and no avoidance contact. Initial penetration: the deepest object surface
-sample inside a hand primitive at the grasp pose as given.
+stable and functional and no avoidance contact (and, if ``max_penetration`` is set, an initial
+penetration within it). Initial penetration: the deepest object surface sample inside a hand
+primitive at the grasp pose as given.
 
 Results file (``.npz``, readable with NumPy alone): ``meta`` (JSON: format "cordex-verify",
 version, protocol, directions, hand, fingers, grasp file and its SHA-256, objects), and per grasp
@@ -72,6 +73,7 @@ class VerifyConfig:
     force_scale: float = 0.5  # push force in N per kg of object mass
     max_displacement: float = 0.02  # m
     max_rotation_deg: float | None = None  # None: rotation is reported, not judged
+    max_penetration: float | None = None  # m; None: initial penetration is reported, not judged (as D(R,O))
     functional_epsilon: float = 0.001  # m
     avoid_margin: float = 0.001  # m
     ke: float = 1000.0  # joint drive stiffness, N m / rad
@@ -438,6 +440,7 @@ class Verifier:
             avoid = avoid_d <= cfg.avoid_margin
         else:
             avoid_d, avoid = np.full(n, np.nan), np.zeros(n, bool)
+        pen_ok = np.ones(n, bool) if cfg.max_penetration is None else pen <= cfg.max_penetration
         failure = []
         for i in range(n):
             why = []
@@ -450,8 +453,10 @@ class Verifier:
                 why.append("not_functional:" + ",".join(far))
             if avoid[i]:
                 why.append("avoid_contact")
+            if not pen_ok[i]:
+                why.append("penetration")
             failure.append(";".join(why))
-        return {"success": stable & functional & ~avoid, "stable": stable, "functional": functional, "avoid_contact": avoid,
+        return {"success": stable & functional & ~avoid & pen_ok, "stable": stable, "functional": functional, "avoid_contact": avoid,
                 "displacement": disp, "rotation": rot, "penetration": pen.astype(np.float64), "finger_distance": finger_d,
                 "avoid_distance": avoid_d.astype(np.float64), "failure": np.array(failure, dtype="<U96")}
 

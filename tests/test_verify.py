@@ -170,6 +170,11 @@ def test_functional_and_avoidance_regions_are_judged(hands, exported, bar):
     assert "avoid_contact" in out["finger_on_avoid"]["failure"][0]
     assert not out["functional_elsewhere"]["functional"][0] and "not_functional" in out["functional_elsewhere"]["failure"][0]
     assert np.all(out["clean"]["finger_distance"][0][[h.fingers.index("thumb"), h.fingers.index("index")]] <= 0.001)
+    # the hand pushed 1 cm into the bar: reported always, judged only with max_penetration
+    deep = rp[:1] + np.array([[0.0, -0.01, 0.0]])
+    strict = Verifier(h, exported[("inspire", "usd")], bar[1], cases["clean"], 1, VerifyConfig(**SHORT, max_penetration=0.002),
+                      "cpu").run(deep, rq[:1], q[:1])
+    assert strict["penetration"][0] > 0.005 and not strict["success"][0] and "penetration" in strict["failure"][0]
 
 
 def _grasp_file(path, h, object_usd, rp, rq, q):
