@@ -87,6 +87,7 @@ class VerifyConfig:
     solver_iterations: int = 20
     ls_iterations: int = 10
     cone: str = "elliptic"
+    impratio: float = 20.0  # MuJoCo frictional-to-normal impedance ratio: higher is stiffer friction, less slip (1 slips grasps)
     integrator: str = "implicitfast"
     contacts_per_world: int = 128
     region_samples: int = 1024  # surface samples per region for the proximity checks
@@ -212,7 +213,8 @@ class Verifier:
             raise CordexError("verify", "the mujoco_cpu backend simulates one world: use batches of one grasp")
         self.solver = newton.solvers.SolverMuJoCo(
             m, use_mujoco_contacts=cpu, use_mujoco_cpu=cpu, solver="newton", integrator=cfg.integrator, cone=cfg.cone,
-            iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, nconmax=cfg.contacts_per_world,
+            iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, impratio=cfg.impratio,
+            nconmax=cfg.contacts_per_world,
             njmax=4 * cfg.contacts_per_world)
         opt = getattr(getattr(self.solver, "mjw_model", None), "opt", None)
         if opt is not None and hasattr(opt, "warn_overflow"):  # an unconverged line search is not an error here

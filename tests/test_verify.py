@@ -23,7 +23,7 @@ from cordex_warp.transforms import quat_to_mat
 HALF = np.array([0.05, 0.0175, 0.0175])  # the bar: 10 x 3.5 x 3.5 cm, 500 kg/m^3
 # hand placements (object centre in the palm frame) and starting thumb rotation found to give
 # a wrapping grasp for each hand
-PLACEMENT = {"shadow": (np.array([0.02, -0.03, 0.1]), None), "inspire": (np.array([0.02, -0.05, 0.12]), 1.3)}
+PLACEMENT = {"shadow": (np.array([-0.02, -0.03, 0.08]), None), "inspire": (np.array([0.02, -0.05, 0.12]), 1.3)}
 SHORT = dict(close_steps=60, push_steps=12)
 
 
@@ -100,9 +100,9 @@ def bar(tmp_path_factory):
 
 
 def _variants(h):
-    """The closed grasp, the same grasp with the hand opened, and moved 5 cm away from the bar."""
+    """The closed grasp, the same grasp with the hand opened, and moved away (over 5 cm) from the bar."""
     rp, rq, q = closing_grasp(h)
-    away = rp + np.array([0.0, 0.05, -0.05])  # 5 cm back along the palm normal and 5 cm down the wrist
+    away = rp + np.array([0.0, 0.08, -0.08])  # 8 cm back along the palm normal and 8 cm down the wrist
     return (np.stack([rp, rp, away]), np.stack([rq] * 3), np.stack([q, h.open_pose, q]))
 
 
@@ -113,7 +113,7 @@ def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands
     h = hands[name]
     rp, rq, q = _variants(h)
     assert -0.002 < hand_box_clearance(h, rp[0], rq[0], q[0]) < 0.001  # the closed grasp touches the bar
-    assert hand_box_clearance(h, rp[2], rq[2], q[2]) > 0.005  # moved away: clear of the bar
+    assert hand_box_clearance(h, rp[2], rq[2], q[2]) > 0.02  # moved away: clear of the bar
     v = Verifier(h, exported[(name, "usd")], bar[1], bar[0], 3, device="cpu")  # the default (D(R,O)) protocol
     r = v.run(rp, rq, q)
     assert r["displacement"].shape == (3, 6)
