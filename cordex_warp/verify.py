@@ -14,7 +14,8 @@ Protocol (defaults: D(R,O)'s Isaac Gym check, see ``../shared/REFERENCE.md``): j
 towards a target 15 % past the grasp (away from the open pose), both along the closing joints only
 (those with a non-zero closing direction: abduction and thumb rotation stay at the grasp's values); then a force of 0.5 x object mass
 (N) on the object's centre of mass along +x, +y, +z, -x, -y, -z of the object's frame, 100 steps
-each; dt 1/100 with 2 substeps. Stable if the object's displacement from its pose after closing
+each; dt 1/100 with 2 substeps; MuJoCo's impratio 20 (its default, 1, lets held objects slip
+out of grasps that D(R,O)'s PhysX check would keep). Stable if the object's displacement from its pose after closing
 stays under 2 cm in every direction (rotation reported, optional threshold). Functional if every
 designated finger (its distal and middle links) is within ``functional_epsilon`` (1 mm) of the
 functional region after closing. Avoidance contact if any hand primitive comes within
