@@ -76,12 +76,12 @@ def bench_hand(name, args, device, tmp):
     for i in range(k):
         ref_stable.append(bool(ref.run(rp[n + i:n + i + 1], rq[n + i:n + i + 1], q[n + i:n + i + 1])["stable"][0]))
     cpu_s = (time.perf_counter() - t) / k
-    steps = cfg.close_steps + len(cfg.directions) * cfg.push_steps
+    # steps each world runs: all six pushes in sequence mode, one push per world in parallel mode
+    steps = cfg.close_steps + (len(cfg.directions) if args.mode == "sequence" else 1) * cfg.push_steps
     worlds = v.worlds
     return {"hand": name, "grasps": n, "worlds": worlds, "mode": args.mode, "build_s": build_s, "warmup_s": warm_s,
             "batch_s": batch_s, "grasps_per_s": n / batch_s,
-            "world_substeps_per_s": worlds * steps * cfg.substeps / batch_s * (1 if args.mode == "sequence" else
-                                                                                (cfg.close_steps + cfg.push_steps) / steps),
+            "world_substeps_per_s": worlds * steps * cfg.substeps / batch_s,
             "cpu_s_per_grasp": cpu_s, "cpu_grasps_per_s": 1.0 / cpu_s, "speedup": (n / batch_s) * cpu_s,
             "stable": int(res["stable"].sum()), "functional": int(res["functional"].sum()), "success": int(res["success"].sum()),
             "stable_agreement_with_cpu": float(np.mean(np.array(ref_stable) == res["stable"][:k])) if k else None,

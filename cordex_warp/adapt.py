@@ -264,7 +264,7 @@ class Adapter:
                 iteration()
         if cfg.close_gap is not None and (cfg.close_steps is None or cfg.close_steps > 0):
             t_close = time.perf_counter()
-            self.close_fingers(d)
+            self._close_fingers(d)
             self.timings["close_s"] = time.perf_counter() - t_close
         # final energy terms at the accepted state
         grasp_energy(m, d)
@@ -274,7 +274,7 @@ class Adapter:
         return self._results(d, obj, e0, accepted.numpy())
 
     def _closing_tables(self) -> dict:
-        """Which actuators move each geom (its link or an ancestor driven by them), and which actuators close."""
+        """Which actuators move each geom (its link or an ancestor driven by them), and the closing direction."""
         from .kernels.losses import geom_arrays
 
         h, dev = self.hand, self.device
@@ -286,17 +286,16 @@ class Adapter:
                 moves[link, h.joint_src[j]] = 1
         arr = lambda x, t: wp.array(x, dtype=t, device=dev)  # noqa: E731
         geoms = dict(geom_arrays(h.geoms, dev), moved_by=arr(moves[[g.link for g in h.geoms]], wp.int32))
-        return {"geoms": geoms,
-                "closes": arr((h.close_direction != 0).astype(np.int32), wp.int32),
-                "close_direction": arr(h.close_direction.astype(np.float32), float),
-                "lower": arr(h.lower.astype(np.float32), float), "upper": arr(h.upper.astype(np.float32), float)}
+        return {"geoms": geoms, "close_direction": arr(h.close_direction.astype(np.float32), float),
+                "lower": self.model.lower, "upper": self.model.upper}
 
-    def close_fingers(self, d: EnergyData):
+    def _close_fingers(self, d: EnergyData):
         """Close the hand joint by joint: every closing actuator advances along its closing direction
         until something it moves is within ``close_gap`` of the object.
 
         The optimiser leaves fingers a few millimetres off the surface (the penetration term keeps
         them clear); a grasp needs them touching. Links already touching or penetrating stay.
+        Leaves ``d.fk.q`` updated; the caller's :func:`grasp_energy` recomputes the link poses.
         """
         from .kernels.fk import forward_kinematics
         from .kernels.proximity import actuator_clearance, advance_fingers
@@ -311,11 +310,11 @@ class Adapter:
             closing = h.close_direction != 0
             span = (h.upper - h.lower)[closing] / np.abs(h.close_direction[closing]) if closing.any() else np.zeros(1)
             steps = int(np.ceil(span.max() / cfg.close_step)) + 1
+        dist = wp.empty((d.fk.num_grasps, h.dof), dtype=float, device=self.device)
         for _ in range(steps):
             forward_kinematics(self.model.hand, d.fk)
-            dist = actuator_clearance(self.objects.mesh_ids, t["geoms"], d.grasp_object, d.fk.link_pose, self.hand.dof)
+            actuator_clearance(self.objects.mesh_ids, t["geoms"], d.grasp_object, d.fk.link_pose, dist)
             advance_fingers(t, dist, cfg.close_step, cfg.close_gap, d.fk.q)
-        forward_kinematics(self.model.hand, d.fk)
 
     # ------------------------------------------------------------------ metrics
     def _results(self, d: EnergyData, obj, e0, accepted) -> dict:

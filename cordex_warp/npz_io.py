@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
@@ -26,8 +27,6 @@ def atomic_savez(path: str, compressed: bool = False, **arrays):
 
 def load_npz_with_meta(path: str, keys, fmt: str, version: int, what: str) -> tuple[dict, dict]:
     """(meta, arrays) of a framework ``.npz`` (a JSON ``meta`` plus ``keys``), checked for format and version."""
-    import json
-
     from .errors import CordexError
 
     if not os.path.isfile(path):

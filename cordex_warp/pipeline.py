@@ -101,13 +101,12 @@ def _adapt_all(out, objects, hand_names, grasps, iterations, seed, device, log, 
         hand = load_hand(name)
         ver, ok = None, None
         if verify:
-            from .verify import verify_grasp_set
+            from .verify import load_results, verify_grasp_set
 
             res_path = os.path.join(out, "verify", f"{name}.npz")
             log(f"verifying {s['grasps']} {name} grasps in Newton (six pushes each)")
             ver = verify_grasp_set(g, res_path, device=device)
-            with np.load(res_path) as z:
-                ok = z["success"]
+            ok = load_results(res_path)[1]["success"]
             log(f"  {ver['success']} succeed (stable {ver['stable']}, functional {ver['functional']}) -> {res_path}")
         scenes = []
         for o, p in enumerate(objects):

@@ -301,14 +301,14 @@ class Verifier:
     # ---------------------------------------------------------------- one batch
     def _world_q(self, root_pos, root_quat, q_full):
         """(worlds, coords) joint coordinates with the hand at q_full and the object at inv(root pose)."""
-        from .transforms import quat_conj, quat_rotate
+        from .transforms import quat_conj, quat_rotate, wxyz_to_xyzw
 
         t, n = self.tables, len(q_full)
         Q = np.tile(t.template_q, (n, 1))
         Q[:, t.joint_coord] = q_full
         iq = quat_conj(np.asarray(root_quat, np.float64))
         Q[:, t.object_coord:t.object_coord + 3] = -quat_rotate(iq, np.asarray(root_pos, np.float64))
-        Q[:, t.object_coord + 3:t.object_coord + 7] = np.concatenate([iq[:, 1:], iq[:, :1]], 1)  # xyzw
+        Q[:, t.object_coord + 3:t.object_coord + 7] = wxyz_to_xyzw(iq)
         return Q
 
     def _proximity(self, state) -> np.ndarray:
@@ -330,7 +330,7 @@ class Verifier:
         """
         import newton
 
-        from .transforms import quat_conj, quat_mul, quat_rotate
+        from .transforms import quat_conj, quat_mul, quat_rotate, xyzw_to_wxyz
 
         cfg, h, t = self.cfg, self.hand, self.tables
         n = len(q)
@@ -390,7 +390,7 @@ class Verifier:
         avoid_d = prox[:, SET_AVOID, -1].astype(np.float64)
         disp = np.zeros((W, self.num_dirs))
         rot = np.zeros((W, self.num_dirs))
-        R0 = quat_conj(np.concatenate([closed[:, 6:7], closed[:, 3:6]], 1))  # inverse of the closed orientation
+        R0 = quat_conj(xyzw_to_wxyz(closed[:, 3:7]))  # inverse of the closed orientation
         inv_rq = quat_conj(rq)
         force_dirs = np.array([DIRECTIONS[d] for d in cfg.directions], np.float64)
         # object axes at the start are the grasp frame's: world force = R(inv(root_quat)) @ e
@@ -405,12 +405,10 @@ class Verifier:
             self._steps(cfg.push_steps, hook)
             pose = self._object_pose(s0)
             dpos = np.linalg.norm(pose[:, :3] - closed[:, :3], axis=1)
-            dq = quat_mul(np.concatenate([pose[:, 6:7], pose[:, 3:6]], 1), R0)
+            dq = quat_mul(xyzw_to_wxyz(pose[:, 3:7]), R0)
             ang = np.degrees(2 * np.arccos(np.clip(np.abs(dq[:, 0]), 0.0, 1.0)))
-            cols = np.arange(self.num_dirs) if k is None else [k]
-            for c in cols:
-                sel = slice(None) if k is not None else (np.arange(W) % self.num_dirs == c)
-                disp[sel, c], rot[sel, c] = dpos[sel], ang[sel]
+            col = np.arange(W) % self.num_dirs if k is None else np.full(W, k)  # each world's direction
+            disp[np.arange(W), col], rot[np.arange(W), col] = dpos, ang
             avoid_d = np.minimum(avoid_d, self._proximity(s0)[:, SET_AVOID, -1])
         self.force.zero_()
 
@@ -428,17 +426,19 @@ class Verifier:
     def _judge(self, disp, rot, pen, finger_d, avoid_d) -> dict:
         cfg, h = self.cfg, self.hand
         n = len(disp)
-        ok_disp = np.all(disp < cfg.max_displacement, axis=1) & np.all(np.isfinite(disp), axis=1)
-        ok_rot = np.ones(n, bool) if cfg.max_rotation_deg is None else np.all(rot < cfg.max_rotation_deg, axis=1)
-        stable = ok_disp & ok_rot
+        # per direction: moved too far (NaN counts as too far) or, if judged, turned too far
+        bad_dir = ~(disp < cfg.max_displacement)
+        if cfg.max_rotation_deg is not None:
+            bad_dir |= ~(rot < cfg.max_rotation_deg)
+        stable = ~bad_dir.any(axis=1)
         fingers = list(h.fingers)
         designated = [fingers.index(f) for f in self.asset.designated_fingers if f in fingers]
         if self.has_set[SET_FUNCTIONAL]:
             finger_d = np.where(finger_d > 1e5, np.nan, finger_d)
-            functional = np.all(finger_d[:, designated] <= cfg.functional_epsilon, axis=1) if designated else np.ones(n, bool)
         else:
             finger_d = np.full_like(finger_d, np.nan)
-            functional = np.ones(n, bool)
+        far = ~(finger_d[:, designated] <= cfg.functional_epsilon)  # (n, designated)
+        functional = ~far.any(axis=1) if self.has_set[SET_FUNCTIONAL] else np.ones(n, bool)
         if self.has_set[SET_AVOID]:
             avoid = avoid_d <= cfg.avoid_margin
         else:
@@ -448,12 +448,9 @@ class Verifier:
         for i in range(n):
             why = []
             if not stable[i]:
-                bad = [d for c, d in enumerate(cfg.directions)
-                       if not (disp[i, c] < cfg.max_displacement) or (cfg.max_rotation_deg is not None and rot[i, c] >= cfg.max_rotation_deg)]
-                why.append("unstable:" + ",".join(bad))
+                why.append("unstable:" + ",".join(d for c, d in enumerate(cfg.directions) if bad_dir[i, c]))
             if not functional[i]:
-                far = [fingers[f] for f in designated if not (finger_d[i, f] <= cfg.functional_epsilon)]
-                why.append("not_functional:" + ",".join(far))
+                why.append("not_functional:" + ",".join(fingers[f] for j, f in enumerate(designated) if far[i, j]))
             if avoid[i]:
                 why.append("avoid_contact")
             if not pen_ok[i]:
@@ -465,18 +462,17 @@ class Verifier:
 
     def _recording(self, frames: np.ndarray, rp, rq) -> dict:
         """Frames (T, bodies, 7 xyzw) of one world, in the grasp's object frame (pos + wxyz)."""
-        from .transforms import quat_mul, quat_rotate
+        from .transforms import quat_mul, quat_rotate, xyzw_to_wxyz
 
         t = self.tables
         T = len(frames)
-        pos, quat = frames[..., :3].astype(np.float64), np.concatenate([frames[..., 6:7], frames[..., 3:6]], -1).astype(np.float64)
+        pos, quat = frames[..., :3].astype(np.float64), xyzw_to_wxyz(frames[..., 3:7]).astype(np.float64)
         # world (hand frame) -> object's initial frame: x_o = R(rq) x_w + rp
         rqb = np.broadcast_to(rq, quat.shape)
         pos_o = quat_rotate(rqb.reshape(-1, 4), pos.reshape(-1, 3)).reshape(pos.shape) + rp
         quat_o = quat_mul(rqb.reshape(-1, 4), quat.reshape(-1, 4)).reshape(quat.shape)
         pose = np.concatenate([pos_o, quat_o], -1)
-        dt_frame = self.cfg.dt
-        return {"time": np.arange(T) * dt_frame, "link_pose": pose[:, t.link_body], "object_pose": pose[:, t.object_body]}
+        return {"time": np.arange(T) * self.cfg.dt, "link_pose": pose[:, t.link_body], "object_pose": pose[:, t.object_body]}
 
 
 # ----------------------------------------------------------------------------------- job
@@ -588,7 +584,7 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
             export_hand(h, "usd", hand_usd)
 
     batches = _batches(oi, batch)
-    verifiers: dict = {}
+    v, v_key = None, None  # one model alive at a time
     t_sim, simulated, reused = 0.0, 0, 0
     rec_dir = os.path.splitext(out)[0] + ".recordings"
     for b, (o, idx) in enumerate(batches):
@@ -607,9 +603,8 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
                 continue
         size = min(batch, int(np.sum(oi == o)))
         key = (o, size)
-        if key not in verifiers:
-            verifiers = {key: Verifier(h, hand_usd, objects[o]["path"], assets[o], size, cfg, device)}  # one model alive
-        v = verifiers[key]
+        if key != v_key:
+            v, v_key = Verifier(h, hand_usd, objects[o]["path"], assets[o], size, cfg, device), key
         t = time.perf_counter()
         res = v.run(arr["root_pos"][idx], arr["root_quat"][idx], arr["q"][idx],
                     record=[int(np.nonzero(idx == i)[0][0]) for i in want_rec])

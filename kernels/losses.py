@@ -185,12 +185,10 @@ def _sphere_inside(
 ):
     n, i = wp.tid()
     p = sphere_start + i
-    q = wp.mesh_query_point_sign_winding_number(mesh_ids[grasp_object[n]], point_pos_detached[n, p], MAX_QUERY, 2.0, 0.5)
+    sd = signed_distance(mesh_ids[grasp_object[n]], point_pos_detached[n, p])
     s = float(0.0)
-    if q.result:
-        c = wp.mesh_eval_position(mesh_ids[grasp_object[n]], q.face, q.u, q.v)
-        if point_radius[p] - q.sign * wp.length(point_pos_detached[n, p] - c) > 0.0:
-            s = q.sign
+    if point_radius[p] - sd > 0.0:
+        s = wp.where(sd < 0.0, -1.0, 1.0)
     sphere_sign[n, i] = s
 
 

@@ -173,7 +173,6 @@ def _actuator_clearance(
 @wp.kernel
 def _advance_fingers(
     # Model:
-    closes: wp.array(dtype=wp.int32),  # 1 for actuators that close the hand
     close_direction: wp.array(dtype=float),
     lower: wp.array(dtype=float),
     upper: wp.array(dtype=float),
@@ -185,15 +184,16 @@ def _advance_fingers(
     q: wp.array2d(dtype=float),
 ):
     n, a = wp.tid()
-    if closes[a] != 0:
+    if close_direction[a] != 0.0:  # only the closing actuators move
         if dist[n, a] > gap:
             q[n, a] = wp.clamp(q[n, a] + step * close_direction[a], lower[a], upper[a])
 
 
-def actuator_clearance(mesh_ids, geoms: dict, grasp_object, link_pose, num_actuators: int):
-    """(grasp, actuator) closest signed distance to the grasp's object mesh of the primitives each actuator moves."""
+def actuator_clearance(mesh_ids, geoms: dict, grasp_object, link_pose, dist):
+    """Fill ``dist`` (grasp, actuator) with the closest signed distance to the grasp's object mesh of
+    the primitives each actuator moves."""
     n, dev = link_pose.shape[0], link_pose.device
-    dist = wp.full((n, num_actuators), BIG, dtype=float, device=dev)
+    dist.fill_(BIG)
     wp.launch(_actuator_clearance, dim=(n, geoms["link"].shape[0], CORE_POINTS),
               inputs=[mesh_ids, geoms["link"], geoms["kind"], geoms["pose"], geoms["size"], geoms["moved_by"], grasp_object,
                       link_pose], outputs=[dist], device=dev)
@@ -203,5 +203,5 @@ def actuator_clearance(mesh_ids, geoms: dict, grasp_object, link_pose, num_actua
 def advance_fingers(tables: dict, dist, step: float, gap: float, q):
     """One closing step: every closing actuator whose moved primitives are all farther than ``gap`` from the
     object moves ``step`` along its closing direction (close-until-contact, joint by joint)."""
-    wp.launch(_advance_fingers, dim=q.shape, inputs=[tables["closes"], tables["close_direction"], tables["lower"],
-              tables["upper"], float(step), float(gap), dist], outputs=[q], device=q.device)
+    wp.launch(_advance_fingers, dim=q.shape, inputs=[tables["close_direction"], tables["lower"], tables["upper"],
+              float(step), float(gap), dist], outputs=[q], device=q.device)
