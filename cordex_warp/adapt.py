@@ -255,9 +255,9 @@ class Adapter:
         use_graph = (self.device.is_cuda if capture is None else capture) and cfg.iterations > 1
         if use_graph:
             iteration()  # warm up (module loads) outside the capture
-            with wp.ScopedCapture(device=dev) as cap:
+            with wp.ScopedCapture(device=dev) as cap:  # records, does not run
                 iteration()
-            for _ in range(cfg.iterations - 2):
+            for _ in range(cfg.iterations - 1):
                 wp.capture_launch(cap.graph)
         else:
             for _ in range(cfg.iterations):

@@ -286,10 +286,9 @@ class Verifier:
 
     def _steps(self, k: int, on_step=None):
         if self._graph is None and self.device.is_cuda and on_step is None and self.pipeline is not None:
-            with wp.ScopedCapture(device=self.device) as cap:
+            with wp.ScopedCapture(device=self.device) as cap:  # records the step, does not run it
                 self._step()
             self._graph = cap.graph
-            k -= 1
         for i in range(k):
             if self._graph is not None and on_step is None:
                 wp.capture_launch(self._graph)
