@@ -270,3 +270,12 @@ def _chain(h, link):
         out.append(link)
         link = int(h.link_parent[link])
     return out
+
+
+def test_graph_captured_optimisation_runs_every_iteration(hands):
+    """A captured graph is recorded, not run: the captured loop must match the plain loop exactly."""
+    cfg = lambda: AdaptConfig(num_samples=128, iterations=6, seed=5, close_gap=None)  # noqa: E731
+    plain = Adapter(hands["inspire"], [box_asset()], [pinch_contacts()], "cpu", cfg()).run(2, capture=False)
+    graph = Adapter(hands["inspire"], [box_asset()], [pinch_contacts()], "cpu", cfg()).run(2, capture=True)
+    np.testing.assert_array_equal(plain["q"], graph["q"])
+    np.testing.assert_array_equal(plain["root_pos"], graph["root_pos"])
