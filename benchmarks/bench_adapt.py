@@ -139,7 +139,8 @@ def bench_hand(hand_name, args, device):
         "warp_ms": warp_ms, "torch_ms": torch_ms, "speedup": torch_ms / warp_ms,
         "term_rel_err": term_err, "grad_rel_err": grad_err,
         "iterations": args.iterations, "adapt_s": run_s, "grasps_per_s": n / run_s, "optimise_s": opt_s,
-        "optimised_grasps_per_s": n / opt_s, "ms_per_iteration": opt_s / args.iterations * 1e3, "timings": ad.timings,
+        "optimised_grasps_per_s": n / opt_s, "ms_per_iteration": ad.timings["loop_s"] / args.iterations * 1e3,
+        "init_s": ad.timings["init_s"], "loop_s": ad.timings["loop_s"], "close_s": ad.timings.get("close_s", 0.0), "timings": ad.timings,
         "kernel_profile_ms": profile,
         "median_contact_mm": float(np.nanmedian(cd)), "median_penetration_mm": float(np.median(res["penetration"]) * 1000),
         "energy_initial": float(np.median(res["energy_initial"])), "energy_final": float(np.median(res["energy"])),
@@ -176,11 +177,14 @@ def main():
             "device_alias": str(device), "date": time.strftime("%Y-%m-%d"), "commit": commit, "host": platform.node(), "rows": rows}
     print(f"\ndevice {info['device']} ({device}), {args.grasps} grasps, {args.samples} samples, commit {commit}")
     print(f"{'hand':8s} {'warp e+g ms':>12s} {'torch e+g ms':>13s} {'speedup':>8s} {'term err':>9s} {'grad err':>9s} "
-          f"{'iters':>6s} {'opt s':>7s} {'ms/it':>6s} {'opt grasps/s':>12s} {'total s':>8s} {'contact mm':>10s} {'pen mm':>7s}")
+          f"{'iters':>6s} {'init s':>7s} {'loop s':>7s} {'ms/it':>6s} {'close s':>7s} {'total s':>8s} {'grasps/s':>9s} "
+          f"{'contact mm':>10s} {'pen mm':>7s}")
     for r in rows:
         print(f"{r['hand']:8s} {r['warp_ms']:12.3f} {r['torch_ms']:13.1f} {r['speedup']:7.1f}x {r['term_rel_err']:9.1e} "
-              f"{r['grad_rel_err']:9.1e} {r['iterations']:6d} {r['optimise_s']:7.2f} {r['ms_per_iteration']:6.2f} "
-              f"{r['optimised_grasps_per_s']:12.0f} {r['adapt_s']:8.2f} {r['median_contact_mm']:10.2f} {r['median_penetration_mm']:7.2f}")
+              f"{r['grad_rel_err']:9.1e} {r['iterations']:6d} {r['init_s']:7.2f} {r['loop_s']:7.2f} {r['ms_per_iteration']:6.2f} "
+              f"{r['close_s']:7.2f} {r['adapt_s']:8.2f} {r['grasps_per_s']:9.0f} {r['median_contact_mm']:10.2f} "
+              f"{r['median_penetration_mm']:7.2f}")
+    print("grasps/s: end to end (start search, iterations, closing, metrics) over total s")
     for r in rows:
         if r["kernel_profile_ms"]:
             print(f"{r['hand']} energy+gradient kernels (ms): " + ", ".join(f"{k[:48]} {v:.2f}" for k, v in r["kernel_profile_ms"]))

@@ -52,8 +52,8 @@ class AdaptConfig:
     num_samples: int = 2048
     seed: int = 0
     close_gap: float | None = 0.0005  # after optimising, close every finger until within this of the surface (None: off)
-    close_step: float = 0.005  # radians per closing step
-    close_steps: int | None = None  # None: enough to sweep the widest closing range
+    close_step: float = 0.002  # radians: the smallest closing step (steps are conservative advancement, see _close_fingers)
+    close_steps: int = 48  # at most this many closing steps
     weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
     alpha: float = DEFAULT_ALPHA
 
@@ -152,41 +152,50 @@ class Adapter:
         pads, pad_n = h.points_numpy(np.zeros((len(fracs), 3)), eye, qpre, "fingertip")  # (S, F, 3)
         palm = h.aux.pos[h.aux.link == 0]
         palm_c = palm.mean(0) if len(palm) else np.zeros(3)
-        cand_p, cand_q = np.zeros((n, M, 3)), np.zeros((n, M, 4))
-        cand_k = np.zeros((n, M), np.int64)
-        hand_sel = np.zeros((n, F), np.int32)
+        # candidate resolved by each finger: a random hand point of its links, a confidence-weighted object candidate
+        cs, ci = self._cand_start_host, self._cand_idx_host
+        hand_sel = np.stack([ci[rng.integers(cs[f], cs[f + 1], n)] for f in range(F)], 1).astype(np.int32)
         obj_sel = -np.ones((n, F), np.int32)
-        for i in range(n):
-            o = obj[i]
+        u = rng.random((n, F))
+        for f in range(F):
+            k_f = count[obj, f]
+            has = k_f > 0
+            below = (cdf[obj, f] < u[:, f : f + 1]) & (np.arange(cdf.shape[2]) < k_f[:, None])
+            obj_sel[has, f] = np.minimum(below.sum(1), k_f - 1)[has]
+        cand_k = rng.integers(len(fracs), size=(n, M))
+        roll = rng.uniform(0, 2 * np.pi, (n, M))
+        u_dir = rng.normal(size=(n, M, 3))
+        u_dir /= np.linalg.norm(u_dir, axis=-1, keepdims=True)
+        R = np.zeros((n, M, 3, 3))
+        t = np.zeros((n, M, 3))
+        lift = np.zeros((n, M, 3))
+        for o in range(len(self.assets)):  # one placement rule per object (its fingers with targets)
+            rows = np.nonzero(obj == o)[0]
             tf = np.nonzero(count[o] > 0)[0]
-            for f in range(F):
-                a_, b_ = self._cand_start_host[f], self._cand_start_host[f + 1]
-                hand_sel[i, f] = self._cand_idx_host[rng.integers(a_, b_)]
-                if count[o, f] > 0:
-                    obj_sel[i, f] = min(int(np.searchsorted(cdf[o, f, : count[o, f]], rng.random())), count[o, f] - 1)
-            tgt = np.array([pos_c[o, f, obj_sel[i, f]] for f in tf]).reshape(-1, 3)
-            tn = np.array([nrm_c[o, f, obj_sel[i, f]] for f in tf]).reshape(-1, 3)
-            for j in range(M):
-                k = int(rng.integers(len(fracs)))
-                cand_k[i, j] = k
-                if len(tf) >= 2:
-                    src = np.concatenate([pads[k, tf], pads[k, tf] + cfg.init_offset * pad_n[k, tf]])
-                    dst = np.concatenate([tgt, tgt - cfg.init_offset * tn])
-                    R, t = _kabsch(src, dst)
-                elif len(tf) == 1:
-                    R = quat_to_mat(axis_angle_quat(tn[0], rng.uniform(0, 2 * np.pi))) @ quat_to_mat(rotation_between(pad_n[k, tf[0]], -tn[0]))
-                    t = tgt[0] - R @ pads[k, tf[0]]
-                else:
-                    u = rng.normal(size=3)
-                    u /= np.linalg.norm(u)
-                    R = quat_to_mat(axis_angle_quat(u, rng.uniform(0, 2 * np.pi))) @ _frame_with_y(u)
-                    ext = float((self.assets[o].vertices @ u).max())
-                    t = u * (ext + 0.01) - R @ palm_c
-                    tn = u[None]
-                lift = tn.mean(0)
-                lift = lift / np.linalg.norm(lift) if np.linalg.norm(lift) > 1e-6 else np.zeros(3)
-                cand_p[i, j] = t + cfg.init_lift * lift
-                cand_q[i, j] = mat_to_quat(R)
+            k = cand_k[rows]  # (g, M)
+            tgt = pos_c[o, tf[None, :], obj_sel[rows][:, tf]]  # (g, T, 3)
+            tn = nrm_c[o, tf[None, :], obj_sel[rows][:, tf]]
+            if len(tf) >= 2:  # Kabsch of the pads (and pad-normal offsets) onto the targets (and normal offsets)
+                src = np.concatenate([pads[k][:, :, tf], pads[k][:, :, tf] + cfg.init_offset * pad_n[k][:, :, tf]], 2)
+                dst = np.concatenate([tgt, tgt - cfg.init_offset * tn], 1)[:, None]
+                Rg, tg = _kabsch(src, np.broadcast_to(dst, src.shape))
+                ln = np.broadcast_to(tn.mean(1)[:, None], (len(rows), M, 3))
+            elif len(tf) == 1:  # the pad against the target normal, a random roll about it
+                n0 = np.broadcast_to(tn[:, None, 0], (len(rows), M, 3))
+                Rg = quat_to_mat(axis_angle_quat(n0, roll[rows])) @ quat_to_mat(rotation_between(pad_n[k][:, :, tf[0]], -n0))
+                tg = tgt[:, None, 0] - np.einsum("gmij,gmj->gmi", Rg, pads[k][:, :, tf[0]])
+                ln = n0
+            else:  # no targets: the palm faces the object from a random direction
+                ud = u_dir[rows]
+                Rg = quat_to_mat(axis_angle_quat(ud, roll[rows])) @ _frame_with_y(ud)
+                ext = (ud @ self.assets[o].vertices.T).max(-1)
+                tg = ud * (ext[..., None] + 0.01) - np.einsum("gmij,j->gmi", Rg, palm_c)
+                ln = ud
+            R[rows], t[rows] = Rg, tg
+            norm = np.linalg.norm(ln, axis=-1, keepdims=True)
+            lift[rows] = np.where(norm > 1e-6, ln / np.maximum(norm, 1e-12), 0.0)
+        cand_p = t + cfg.init_lift * lift
+        cand_q = mat_to_quat(R)
         qc = qpre[cand_k]  # (n, M, dof)
         qc = np.clip(qc + rng.normal(0, cfg.joint_jitter, qc.shape), h.lower, h.upper)
         b = self._lowest_energy(obj, cand_p, cand_q, qc, hand_sel, obj_sel)
@@ -252,50 +261,45 @@ class Adapter:
         energy_and_grad()
         e0 = d.total.numpy().copy()
         t_opt = time.perf_counter()
-        use_graph = (self.device.is_cuda if capture is None else capture) and cfg.iterations > 1
-        if use_graph:
-            iteration()  # warm up (module loads) outside the capture
-            with wp.ScopedCapture(device=dev) as cap:  # records, does not run
-                iteration()
-            for _ in range(cfg.iterations - 1):
-                wp.capture_launch(cap.graph)
-        else:
-            for _ in range(cfg.iterations):
-                iteration()
-        if cfg.close_gap is not None and (cfg.close_steps is None or cfg.close_steps > 0):
+        use_graph = self.device.is_cuda if capture is None else capture
+        _repeat(iteration, cfg.iterations, use_graph, dev)
+        wp.synchronize_device(dev)
+        self.timings["loop_s"] = time.perf_counter() - t_opt
+        if cfg.close_gap is not None and cfg.close_steps > 0:
             t_close = time.perf_counter()
-            self._close_fingers(d)
+            self._close_fingers(d, use_graph)
+            wp.synchronize_device(dev)
             self.timings["close_s"] = time.perf_counter() - t_close
         # final energy terms at the accepted state
         grasp_energy(m, d)
         full_joint_q(m.hand, d.fk)
         wp.synchronize_device(dev)
-        self.timings["optimise_s"] = time.perf_counter() - t_opt
+        self.timings["optimise_s"] = time.perf_counter() - t_opt  # iterations, closing, final energy
         return self._results(d, obj, e0, accepted.numpy())
 
     def _closing_tables(self) -> dict:
-        """Which actuators move each geom (its link or an ancestor driven by them), and the closing direction."""
+        """Which actuators move each geom (its link or an ancestor driven by them), the closing
+        direction, and each actuator's lever bound (see :func:`closing_levers`)."""
         from .kernels.losses import geom_arrays
 
         h, dev = self.hand, self.device
-        moves = np.zeros((h.num_links, h.dof), np.int32)  # link moved by actuator
-        for link in range(1, h.num_links):
-            moves[link] = moves[h.link_parent[link]]
-            j = h.link_joint[link]
-            if j >= 0:
-                moves[link, h.joint_src[j]] = 1
+        moves = _geom_moved_by(h)
         arr = lambda x, t: wp.array(x, dtype=t, device=dev)  # noqa: E731
-        geoms = dict(geom_arrays(h.geoms, dev), moved_by=arr(moves[[g.link for g in h.geoms]], wp.int32))
+        geoms = dict(geom_arrays(h.geoms, dev), moved_by=arr(moves, wp.int32))
         return {"geoms": geoms, "close_direction": arr(h.close_direction.astype(np.float32), float),
-                "lower": self.model.lower, "upper": self.model.upper}
+                "lever": arr(closing_levers(h).astype(np.float32), float), "lower": self.model.lower, "upper": self.model.upper}
 
-    def _close_fingers(self, d: EnergyData):
-        """Close the hand joint by joint: every closing actuator advances along its closing direction
-        until something it moves is within ``close_gap`` of the object.
+    def _close_fingers(self, d: EnergyData, use_graph: bool = False):
+        """Close the hand: every closing actuator advances along its closing direction until something
+        it moves is within ``close_gap`` of the object (or it reaches its limit).
 
+        Conservative advancement: each step an actuator moves by its clearance over the gap divided by
+        a bound on how fast the primitives it moves approach anything (its lever, which counts the
+        other actuators moving the same primitives), so no step overshoots the gap; at least
+        ``close_step``. Converges in tens of steps instead of sweeping the range at a fixed step.
         The optimiser leaves fingers a few millimetres off the surface (the penetration term keeps
-        them clear); a grasp needs them touching. Links already touching or penetrating stay.
-        Leaves ``d.fk.q`` updated; the caller's :func:`grasp_energy` recomputes the link poses.
+        them clear); a grasp needs them touching. Leaves ``d.fk.q`` updated; the caller's
+        :func:`grasp_energy` recomputes the link poses.
         """
         from .kernels.fk import forward_kinematics
         from .kernels.proximity import actuator_clearance, advance_fingers
@@ -304,17 +308,14 @@ class Adapter:
         if not hasattr(self, "_close_tables"):
             self._close_tables = self._closing_tables()
         t = self._close_tables
-        h = self.hand
-        steps = cfg.close_steps
-        if steps is None:
-            closing = h.close_direction != 0
-            span = (h.upper - h.lower)[closing] / np.abs(h.close_direction[closing]) if closing.any() else np.zeros(1)
-            steps = int(np.ceil(span.max() / cfg.close_step)) + 1
-        dist = wp.empty((d.fk.num_grasps, h.dof), dtype=float, device=self.device)
-        for _ in range(steps):
+        dist = wp.empty((d.fk.num_grasps, self.hand.dof), dtype=float, device=self.device)
+
+        def step():
             forward_kinematics(self.model.hand, d.fk)
             actuator_clearance(self.objects.mesh_ids, t["geoms"], d.grasp_object, d.fk.link_pose, dist)
             advance_fingers(t, dist, cfg.close_step, cfg.close_gap, d.fk.q)
+
+        _repeat(step, cfg.close_steps, use_graph, self.device)
 
     # ------------------------------------------------------------------ metrics
     def _results(self, d: EnergyData, obj, e0, accepted) -> dict:
@@ -340,23 +341,108 @@ class Adapter:
         }
 
 
+def _repeat(fn, times: int, use_graph: bool, device):
+    """Run ``fn`` ``times`` times; on a CUDA device the first run warms up (module loads) and the rest
+    replay one captured CUDA graph (a capture records the launches without running them)."""
+    if times < 1:
+        return
+    fn()
+    if use_graph and times > 1:
+        with wp.ScopedCapture(device=device) as cap:
+            fn()
+        for _ in range(times - 1):
+            wp.capture_launch(cap.graph)
+    else:
+        for _ in range(times - 1):
+            fn()
+
+
+def _geom_moved_by(h) -> np.ndarray:
+    """(geom, actuator) 1 where the actuator drives the geom's link or one of its ancestors."""
+    moves = np.zeros((h.num_links, h.dof), np.int32)
+    for link in range(1, h.num_links):
+        moves[link] = moves[h.link_parent[link]]
+        j = h.link_joint[link]
+        if j >= 0:
+            moves[link, h.joint_src[j]] = 1
+    return moves[[g.link for g in h.geoms]]
+
+
+def geom_core_points(h) -> np.ndarray:
+    """(geom, CORE_POINTS, 3) the core points of each primitive in its link frame (as the closing kernels)."""
+    from .kernels.proximity import CORE_POINTS
+
+    out = np.zeros((len(h.geoms), CORE_POINTS, 3))
+    for g, geom in enumerate(h.geoms):
+        size = np.array(list(geom.size) + [0.0] * (3 - len(geom.size)))
+        if geom.kind in ("capsule", "cylinder"):
+            local = np.zeros((CORE_POINTS, 3))
+            local[:, 2] = np.linspace(-size[1], size[1], CORE_POINTS)
+        elif geom.kind == "box":
+            k = np.arange(8)
+            corners = np.stack([1 - 2 * (k % 2), 1 - 2 * ((k // 2) % 2), 1 - 2 * (k // 4)], 1) * size
+            faces = np.concatenate([np.diag(size), -np.diag(size)])
+            local = np.concatenate([corners, faces])[:CORE_POINTS]
+        else:
+            local = np.zeros((CORE_POINTS, 3))
+        out[g] = local @ quat_to_mat(geom.pose.q).T + geom.pose.p
+    return out
+
+
+def closing_levers(h, samples: int = 64, seed: int = 0, eps: float = 1e-4, safety: float = 1.2) -> np.ndarray:
+    """Per actuator, a bound (m/rad) on how fast the core points of what it moves approach anything
+    when all closing actuators step together: ``max over its geoms g of sum over the closing
+    actuators a' moving g of L[a', g]``, with ``L[a', g]`` the largest core-point speed of g per unit
+    of actuator a' over sampled joint configurations (finite differences), times ``safety``.
+    Non-closing actuators get 1 (unused)."""
+    rng = np.random.default_rng(seed)
+    q = np.concatenate([h.open_pose[None], h.upper[None], h.lower[None],
+                        rng.uniform(h.lower, h.upper, (samples, h.dof))])
+    pts = geom_core_points(h)
+    link = np.array([g.link for g in h.geoms])
+    root = (np.zeros((len(q), 3)), np.tile([1.0, 0, 0, 0], (len(q), 1)))
+
+    def world(qq):
+        R, P = h.fk_numpy(*root, qq)
+        return np.einsum("ngij,gkj->ngki", R[:, link], pts) + P[:, link][:, :, None]
+
+    x0 = world(q)
+    closing = np.nonzero(h.close_direction)[0]
+    moved = _geom_moved_by(h)
+    L = np.zeros((h.dof, len(h.geoms)))
+    for a in closing:
+        dq = np.zeros(h.dof)
+        dq[a] = eps * np.sign(h.close_direction[a])
+        x1 = world(q + dq)
+        L[a] = np.linalg.norm(x1 - x0, axis=-1).max(axis=(0, 2)) / eps * abs(h.close_direction[a])
+    lever = np.ones(h.dof)
+    for a in closing:
+        gs = np.nonzero(moved[:, a])[0]
+        if len(gs):
+            lever[a] = safety * max(L[closing][:, g][moved[g, closing] > 0].sum() for g in gs)
+    return np.maximum(lever, 1e-3)
+
+
 def _kabsch(src: np.ndarray, dst: np.ndarray):
-    """Rotation R and translation t minimising sum |R src + t - dst|^2 (proper rotation)."""
-    cs, cd = src.mean(0), dst.mean(0)
-    H = (src - cs).T @ (dst - cd)
+    """Rotations R and translations t minimising sum |R src + t - dst|^2 (proper rotations), batched
+    over leading dimensions: src, dst (..., P, 3) -> R (..., 3, 3), t (..., 3)."""
+    cs, cd = src.mean(-2, keepdims=True), dst.mean(-2, keepdims=True)
+    H = np.swapaxes(src - cs, -1, -2) @ (dst - cd)
     U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cd - R @ cs
+    V, Ut = np.swapaxes(Vt, -1, -2), np.swapaxes(U, -1, -2)
+    D = np.broadcast_to(np.eye(3), H.shape).copy()
+    D[..., 2, 2] = np.sign(np.linalg.det(V @ Ut))
+    R = V @ D @ Ut
+    return R, cd[..., 0, :] - np.einsum("...ij,...j->...i", R, cs[..., 0, :])
 
 
 def _frame_with_y(u):
-    """Rotation whose -y axis (the palm normal) is -u, i.e. whose +y is u."""
-    y = u / np.linalg.norm(u)
-    helper = np.array([0, 0, 1.0]) if abs(y[2]) < 0.9 else np.array([1.0, 0, 0])
-    z = helper - np.dot(helper, y) * y
-    z /= np.linalg.norm(z)
-    return np.stack([np.cross(y, z), y, z], axis=1)
+    """Rotations (..., 3, 3) whose +y axis is ``u`` (..., 3) (so the palm normal, -y, faces -u)."""
+    y = u / np.linalg.norm(u, axis=-1, keepdims=True)
+    helper = np.where((np.abs(y[..., 2]) < 0.9)[..., None], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
+    z = helper - np.sum(helper * y, -1, keepdims=True) * y
+    z /= np.linalg.norm(z, axis=-1, keepdims=True)
+    return np.stack([np.cross(y, z), y, z], axis=-1)
 
 
 

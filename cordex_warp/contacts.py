@@ -100,13 +100,20 @@ class ContactSet:
         return ContactSet(str(d.get("object_name", "")), fingers, obj, str(d.get("source", "user")), d.get("meta", {})).validate(path)
 
 
-def from_regions(asset, object_path: str | None = None, k: int = 3, fingers=None, seed: int = 0, samples: int = 600) -> ContactSet:
+FINGER_SPACING = 0.022  # metres: adjacent fingertips of a human-sized hand (Shadow 0.022, Inspire ~0.02)
+
+
+def from_regions(asset, object_path: str | None = None, k: int = 3, fingers=None, seed: int = 0, samples: int = 600,
+                 spacing: float = FINGER_SPACING) -> ContactSet:
     """Candidates for the designated fingers from the object's functional region(s).
 
-    Each designated finger gets ``k`` candidates: the region is sampled, split into one band per
-    finger along its longest axis when several fingers share it (the first finger in hand order
-    takes the upper/front end), and each band is clustered into ``k`` parts; a candidate is the
-    surface sample nearest its cluster centre, weighted by the cluster's share of the area.
+    Each designated finger gets ``k`` candidates. When several fingers share the region, it is
+    sampled and cut along its longest axis into adjacent bands, one per non-thumb finger in hand
+    order from the upper/front end, each as wide as the region allows up to ``spacing`` (fingers
+    of a hand lie side by side, not spread over a long grip); a thumb sharing the region takes
+    the first finger's band, so that it can oppose it across the part. Each band is clustered into
+    ``k`` parts; a candidate is the surface sample nearest its cluster centre, weighted by the
+    cluster's share of the band. A finger alone on its region gets the whole region.
     """
     from scipy.cluster.vq import kmeans2
 
@@ -120,14 +127,20 @@ def from_regions(asset, object_path: str | None = None, k: int = 3, fingers=None
         raise CordexError(f"object '{asset.name}'", "has no functional region")
     pts, nrm, _ = surface_samples(asset.vertices, asset.faces, samples, seed, face_mask=mask)
     order = [f for f in FINGERS if f in fingers]
+    rows = [f for f in order if f != "thumb"] or order
     if len(order) > 1:
         c = pts - pts.mean(0)
         axis = np.linalg.svd(c, full_matrices=False)[2][0]
         if axis @ np.array([0.3, 0.0, 1.0]) < 0:  # orient towards up/front
             axis = -axis
         t = c @ axis
-        edges = np.quantile(t, np.linspace(0, 1, len(order) + 1))
-        bands = [(t >= edges[len(order) - 1 - i]) & (t <= edges[len(order) - i]) for i in range(len(order))]
+        top = np.quantile(t, 0.98)  # robust to a few outlying samples
+        w = min((top - t.min()) / len(rows), spacing)
+        band_of = {f: (t <= top - i * w) & (t >= top - (i + 1) * w) for i, f in enumerate(rows)}
+        band_of[rows[0]] |= t > top  # the samples above the robust top
+        if "thumb" in order and rows[0] != "thumb":
+            band_of["thumb"] = band_of[rows[0]]
+        bands = [band_of[f] if band_of[f].sum() >= k else np.ones(len(pts), bool) for f in order]
     else:
         bands = [np.ones(len(pts), bool)]
     out = {}

@@ -66,25 +66,27 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
 
 
 def mat_to_quat(m: np.ndarray) -> np.ndarray:
-    """(w, x, y, z) quaternions with w >= 0 of rotation matrices (..., 3, 3)."""
+    """(w, x, y, z) quaternions with w >= 0 of rotation matrices (..., 3, 3) (Shepperd's method,
+    batched: each matrix uses the best-conditioned of the four forms)."""
     m = np.asarray(m, dtype=np.float64)
     shape = m.shape[:-2]
-    m = m.reshape(-1, 3, 3)
-    out = np.empty((m.shape[0], 4))
-    for i, r in enumerate(m):
-        t = np.trace(r)
-        if t > 0:
-            s = np.sqrt(t + 1.0) * 2
-            out[i] = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-        elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-            s = np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
-            out[i] = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
-        elif r[1, 1] > r[2, 2]:
-            s = np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
-            out[i] = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
-        else:
-            s = np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
-            out[i] = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
+    r = m.reshape(-1, 3, 3)
+    t = np.trace(r, axis1=1, axis2=2)
+    d0, d1, d2 = r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]
+    a, b = r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0]
+    c, e = r[:, 1, 0] - r[:, 0, 1], r[:, 0, 1] + r[:, 1, 0]
+    f, g = r[:, 0, 2] + r[:, 2, 0], r[:, 1, 2] + r[:, 2, 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s0 = np.sqrt(np.maximum(t + 1.0, 0)) * 2
+        s1 = np.sqrt(np.maximum(1.0 + d0 - d1 - d2, 0)) * 2
+        s2 = np.sqrt(np.maximum(1.0 + d1 - d0 - d2, 0)) * 2
+        s3 = np.sqrt(np.maximum(1.0 + d2 - d0 - d1, 0)) * 2
+        forms = np.stack([np.stack([0.25 * s0, a / s0, b / s0, c / s0], -1),
+                          np.stack([a / s1, 0.25 * s1, e / s1, f / s1], -1),
+                          np.stack([b / s2, e / s2, 0.25 * s2, g / s2], -1),
+                          np.stack([c / s3, f / s3, g / s3, 0.25 * s3], -1)], 1)
+    pick = np.where(t > 0, 0, np.where((d0 > d1) & (d0 > d2), 1, np.where(d1 > d2, 2, 3)))
+    out = forms[np.arange(len(r)), pick]
     out *= np.where(out[:, :1] < 0, -1.0, 1.0)
     return quat_normalize(out).reshape(shape + (4,))
 
@@ -125,18 +127,23 @@ def mat_to_rpy(m: np.ndarray) -> np.ndarray:
 
 
 def rotation_between(a, b) -> np.ndarray:
-    """Smallest rotation (w, x, y, z) taking unit vector ``a`` to unit vector ``b``."""
-    a = np.asarray(a, dtype=np.float64) / np.linalg.norm(a)
-    b = np.asarray(b, dtype=np.float64) / np.linalg.norm(b)
+    """Smallest rotations (w, x, y, z) taking unit vectors ``a`` (..., 3) to ``b`` (..., 3)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    a, b = np.broadcast_arrays(a, b)
     c = np.cross(a, b)
-    d = float(np.dot(a, b))
-    if d < -1 + 1e-12:  # opposite: rotate pi about any axis orthogonal to a
+    d = np.sum(a * b, axis=-1)
+    q = np.concatenate([(1.0 + d)[..., None], c], axis=-1)
+    opposite = d < -1 + 1e-12
+    if np.any(opposite):  # rotate pi about any axis orthogonal to a
         ortho = np.cross(a, [1.0, 0.0, 0.0])
-        if np.linalg.norm(ortho) < 1e-6:
-            ortho = np.cross(a, [0.0, 1.0, 0.0])
-        return axis_angle_quat(ortho, np.pi)
-    q = np.array([1.0 + d, *c])
-    return q / np.linalg.norm(q)
+        weak = np.linalg.norm(ortho, axis=-1) < 1e-6
+        ortho = np.where(weak[..., None], np.cross(a, [0.0, 1.0, 0.0]), ortho)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            q = np.where(opposite[..., None], axis_angle_quat(ortho, np.pi), q)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 class Pose:

@@ -146,6 +146,9 @@ def primitive_core_point(kind: int, size: wp.vec3, k: int):
     return p, r
 
 
+CLEARANCE_RANGE = 0.1  # metres: clearances are measured up to this (farther counts as this far)
+
+
 @wp.kernel
 def _actuator_clearance(
     # Model:
@@ -164,7 +167,14 @@ def _actuator_clearance(
     n, g, k = wp.tid()
     p, r = primitive_core_point(geom_kind[g], geom_size[g], k)
     X = wp.transform_multiply(link_pose[n, geom_link[g]], geom_pose[g])
-    d = signed_distance(mesh_ids[grasp_object[n]], wp.transform_point(X, p)) - r
+    x = wp.transform_point(X, p)
+    # a bounded query with the face-normal sign: cheap, and exact where it matters (near the surface);
+    # a core point deeper inside than the range counts as clear (only a start already deep in the object)
+    d = float(CLEARANCE_RANGE)
+    q = wp.mesh_query_point_sign_normal(mesh_ids[grasp_object[n]], x, CLEARANCE_RANGE)
+    if q.result:
+        c = wp.mesh_eval_position(mesh_ids[grasp_object[n]], q.face, q.u, q.v)
+        d = wp.min(q.sign * wp.length(x - c) - r, CLEARANCE_RANGE)
     for a in range(geom_moved_by.shape[1]):
         if geom_moved_by[g, a] != 0:
             wp.atomic_min(dist, n, a, d)
@@ -174,9 +184,10 @@ def _actuator_clearance(
 def _advance_fingers(
     # Model:
     close_direction: wp.array(dtype=float),
+    lever: wp.array(dtype=float),  # per actuator: bound on how fast what it and its co-movers move (m/rad)
     lower: wp.array(dtype=float),
     upper: wp.array(dtype=float),
-    step: float,
+    min_step: float,
     gap: float,
     # Data in:
     dist: wp.array2d(dtype=float),
@@ -184,14 +195,18 @@ def _advance_fingers(
     q: wp.array2d(dtype=float),
 ):
     n, a = wp.tid()
-    if close_direction[a] != 0.0:  # only the closing actuators move
-        if dist[n, a] > gap:
-            q[n, a] = wp.clamp(q[n, a] + step * close_direction[a], lower[a], upper[a])
+    c = close_direction[a]
+    if c != 0.0:  # only the closing actuators move
+        d = dist[n, a]
+        if d > gap:
+            # conservative advancement: no core point moves farther than the clearance left over the gap
+            step = wp.max((d - gap) / lever[a], min_step)
+            q[n, a] = wp.clamp(q[n, a] + step * c, lower[a], upper[a])
 
 
 def actuator_clearance(mesh_ids, geoms: dict, grasp_object, link_pose, dist):
-    """Fill ``dist`` (grasp, actuator) with the closest signed distance to the grasp's object mesh of
-    the primitives each actuator moves."""
+    """Fill ``dist`` (grasp, actuator) with the closest signed distance (up to ``CLEARANCE_RANGE``) to
+    the grasp's object mesh of the primitives each actuator moves."""
     n, dev = link_pose.shape[0], link_pose.device
     dist.fill_(BIG)
     wp.launch(_actuator_clearance, dim=(n, geoms["link"].shape[0], CORE_POINTS),
@@ -200,8 +215,9 @@ def actuator_clearance(mesh_ids, geoms: dict, grasp_object, link_pose, dist):
     return dist
 
 
-def advance_fingers(tables: dict, dist, step: float, gap: float, q):
-    """One closing step: every closing actuator whose moved primitives are all farther than ``gap`` from the
-    object moves ``step`` along its closing direction (close-until-contact, joint by joint)."""
-    wp.launch(_advance_fingers, dim=q.shape, inputs=[tables["close_direction"], tables["lower"], tables["upper"],
-              float(step), float(gap), dist], outputs=[q], device=q.device)
+def advance_fingers(tables: dict, dist, min_step: float, gap: float, q):
+    """One closing step: every closing actuator whose moved primitives are all farther than ``gap``
+    from the object advances along its closing direction by the clearance left over the gap divided
+    by its lever bound (``tables["lever"]``, see :func:`closing_levers`), at least ``min_step``."""
+    wp.launch(_advance_fingers, dim=q.shape, inputs=[tables["close_direction"], tables["lever"], tables["lower"], tables["upper"],
+              float(min_step), float(gap), dist], outputs=[q], device=q.device)

@@ -80,6 +80,8 @@ def test_energy_and_gradients_match_torch_reference(hands, drill, name):
 def test_torch_reference_gradient_matches_finite_differences(hands, drill):
     ad = Adapter(hands["inspire"], [drill], [from_regions(drill)], "cpu", AdaptConfig(num_samples=128, seed=5))
     obj, rp, rq, q, hs, osel = _state(ad, 2)
+    h = hands["inspire"]
+    q = np.clip(q, h.lower + 1e-4, h.upper - 1e-4)  # starts are clipped to the limits, where the L1 limit term has a kink
     ref = _torch(ad)
     args = (torch.tensor(obj), torch.tensor(hs, dtype=torch.long), torch.tensor(osel, dtype=torch.long))
 
@@ -137,9 +139,9 @@ def test_optimiser_lowers_energy_keeps_limits_and_is_deterministic(hands, name):
 def test_contact_prior_alone_reaches_the_targets(hands, name):
     """With only the contact prior (and joint limits), the optimiser puts the designated
     fingers on their targets: the optimiser and the gradients do their job end to end."""
-    cfg = AdaptConfig(num_samples=256, iterations=300, seed=2)
+    cfg = AdaptConfig(num_samples=256, iterations=600, seed=2, close_gap=None)  # the optimiser alone, no closing
     cfg.weights.update(stab=0.0, aux=0.0, pen=0.0, spen=0.0)
-    r = Adapter(hands[name], [box_asset()], [pinch_contacts()], "cpu", cfg).run(6)
+    r = Adapter(hands[name], [box_asset()], [pinch_contacts()], "cpu", cfg).run(8)
     target = np.nanmax(r["target_distance"], axis=1)
     assert np.median(target) < 0.004
 
