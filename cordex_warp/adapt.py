@@ -29,7 +29,11 @@ from .kernels.losses import TERMS, EnergyData, EnergyModel, energy_and_gradient,
 from .kernels.optimize import _accept, _resample, _step_q, _step_quat, _step_vec3, _tick
 from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_between, xyzw_to_wxyz
 
-DEFAULT_WEIGHTS = {"prior": 1.0e5, "stab": 30.0, "aux": 10.0, "joint": 10.0, "pen": 1000.0, "spen": 10.0}
+# Measured on every category's default object, both hands, 24 grasps each (CPU, 300 iterations):
+# against stab 30 / aux 10 / pen 1000, these pull the palm and the free fingers onto the object
+# with the designated fingers on their targets, and 16-20 % instead of 5-10 % of the grasps pass
+# verification (benchmarks/NOTES_adapt.md). The prior stays the strongest term near its target.
+DEFAULT_WEIGHTS = {"prior": 1.0e5, "stab": 1000.0, "aux": 3000.0, "joint": 10.0, "pen": 3000.0, "spen": 10.0}
 DEFAULT_ALPHA = 2.0e-4  # m^2: a 90 degree normal mismatch costs as much as a 1.4 cm offset
 
 
@@ -291,7 +295,8 @@ class Adapter:
 
     def _close_fingers(self, d: EnergyData, use_graph: bool = False):
         """Close the hand: every closing actuator advances along its closing direction until something
-        it moves is within ``close_gap`` of the object (or it reaches its limit).
+        it moves is within ``close_gap`` of the object (or it reaches its limit); one whose links
+        are inside the object backs off the same way until they are clear.
 
         Conservative advancement: each step an actuator moves by its clearance over the gap divided by
         a bound on how fast the primitives it moves approach anything (its lever, which counts the
@@ -321,13 +326,13 @@ class Adapter:
     def _results(self, d: EnergyData, obj, e0, accepted) -> dict:
         h = self.hand
         t = time.perf_counter()
-        met = grasp_metrics(self.model, d)
-        pen, surface, target = (met[k].numpy().astype(np.float64) for k in ("penetration", "surface", "target"))
+        met = grasp_metrics(self.model, d, self.cand_start, self.cand_idx)
+        pen, surface, target, touch = (met[k].numpy().astype(np.float64) for k in ("penetration", "surface", "target", "contact"))
         self.timings["metrics_s"] = time.perf_counter() - t
         osel = d.obj_sel.numpy()
         surface[surface < 0] = np.nan
         has = osel >= 0
-        contact = np.where(has, surface, np.nan)
+        contact = np.where(has, touch, np.nan)  # where the finger touches: its closest contact candidate
         target = np.where(has, target, np.nan)
         q = d.fk.q.numpy()
         return {

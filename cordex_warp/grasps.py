@@ -18,8 +18,10 @@ key                 shape / dtype     meaning
 ``object_candidate`` (N, F) int32     resolved object candidate per finger, -1 without a target
 ``terms``           (N, T) float64    final energy terms, ``meta.terms`` order (unweighted)
 ``energy``          (N,) float64      final weighted energy; ``energy_initial`` before optimising
-``contact_distance`` (N, F) float64   distance of each finger's resolved hand point to the object
-                                      surface, NaN for fingers without a target
+``contact_distance`` (N, F) float64   where each finger touches: distance to the object surface of
+                                      the closest of its contact candidate points (middle and distal
+                                      links; version 1: of its resolved hand point), NaN for fingers
+                                      without a target
 ``target_distance`` (N, F) float64    distance to the resolved target candidate, NaN without one
 ``penetration``     (N,) float64      deepest hand-object interpenetration, metres
 ==================  ================  ====================================================
@@ -35,7 +37,7 @@ import numpy as np
 from .errors import CordexError
 from .npz_io import atomic_savez, load_npz_with_meta
 
-FORMAT, VERSION = "cordex-grasps", 1
+FORMAT, VERSION = "cordex-grasps", 2  # 2: contact_distance over all contact candidates of a finger
 ARRAYS = ("root_pos", "root_quat", "q", "q_full", "object_index", "hand_point", "object_candidate", "terms", "energy",
           "energy_initial", "contact_distance", "target_distance", "penetration")
 

@@ -480,9 +480,31 @@ def _finger_distances(
         target[n, f] = wp.length(h - cand_pos[o, f, k])
 
 
-def grasp_metrics(m: EnergyModel, d: EnergyData) -> dict:
+@wp.kernel
+def _finger_contact(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),
+    cand_start: wp.array(dtype=wp.int32),  # per finger, its range in cand_idx
+    cand_idx: wp.array(dtype=wp.int32),  # hand point indices of the fingers' contact candidates
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    point_pos: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    contact: wp.array2d(dtype=float),
+):
+    n, f = wp.tid()
+    mesh = mesh_ids[grasp_object[n]]
+    best = float(MAX_QUERY)
+    for i in range(cand_start[f], cand_start[f + 1]):
+        best = wp.min(best, surface_distance(mesh, point_pos[n, cand_idx[i]]))
+    contact[n, f] = best
+
+
+def grasp_metrics(m: EnergyModel, d: EnergyData, cand_start=None, cand_idx=None) -> dict:
     """Per grasp, after :func:`grasp_energy`: deepest interpenetration (both ways), and per finger
-    the distance of its resolved hand point to the surface and to its target (-1 where none)."""
+    the distance of its resolved hand point to the surface and to its target (-1 where none); with
+    the fingers' contact candidates (``cand_start``, ``cand_idx``), also ``contact``: the distance
+    to the surface of the closest candidate point of each finger (where the finger touches)."""
     n, dev, o = d.fk.num_grasps, m.hand.device, m.objects
     pen = wp.zeros(n, dtype=float, device=dev)
     wp.launch(_max_object_in_hand, dim=(n, o.num_samples), inputs=[m.geom_link, m.geom_kind, m.geom_pose, m.geom_size,
@@ -494,4 +516,9 @@ def grasp_metrics(m: EnergyModel, d: EnergyData) -> dict:
     target = wp.zeros((n, m.num_fingers), dtype=float, device=dev)
     wp.launch(_finger_distances, dim=(n, m.num_fingers), inputs=[o.mesh_ids, m.cand_pos, d.grasp_object, d.hand_sel, d.obj_sel,
               d.fk.point_pos], outputs=[surface, target], device=dev)
-    return {"penetration": pen, "surface": surface, "target": target}
+    out = {"penetration": pen, "surface": surface, "target": target}
+    if cand_start is not None:
+        out["contact"] = wp.zeros((n, m.num_fingers), dtype=float, device=dev)
+        wp.launch(_finger_contact, dim=(n, m.num_fingers), inputs=[o.mesh_ids, cand_start, cand_idx, d.grasp_object, d.fk.point_pos],
+                  outputs=[out["contact"]], device=dev)
+    return out

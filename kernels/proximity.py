@@ -202,6 +202,10 @@ def _advance_fingers(
             # conservative advancement: no core point moves farther than the clearance left over the gap
             step = wp.max((d - gap) / lever[a], min_step)
             q[n, a] = wp.clamp(q[n, a] + step * c, lower[a], upper[a])
+        elif d < 0.0:
+            # penetrating: back off towards the gap, by no more than the depth plus the gap
+            step = wp.max((gap - d) / lever[a], min_step)
+            q[n, a] = wp.clamp(q[n, a] - step * c, lower[a], upper[a])
 
 
 def actuator_clearance(mesh_ids, geoms: dict, grasp_object, link_pose, dist):

@@ -262,6 +262,8 @@ def test_closing_brings_every_closing_joint_to_contact_or_its_limit(hands):
             at_limit = r["q"][i, a] >= h.upper[a] - 1e-5
             c = hand_box_clearance(h, r["root_pos"][i], r["root_quat"][i], r["q"][i], moved[a], np.zeros(3), half)
             assert at_limit or c < cfg.close_gap + 1.5e-3, (i, a, c)
+            # and fingers that ended inside were backed off (open limit aside)
+            assert r["q"][i, a] <= h.lower[a] + 1e-5 or c > -1.0e-3, (i, a, c)
             checked += not at_limit
     assert checked > 0
 
@@ -281,3 +283,49 @@ def test_graph_captured_optimisation_runs_every_iteration(hands):
     graph = Adapter(hands["inspire"], [box_asset()], [pinch_contacts()], "cpu", cfg()).run(2, capture=True)
     np.testing.assert_array_equal(plain["q"], graph["q"])
     np.testing.assert_array_equal(plain["root_pos"], graph["root_pos"])
+
+
+def cylinder_asset():
+    m = trimesh.creation.cylinder(radius=0.022, height=0.14, sections=48)
+    side = np.nonzero(np.abs(m.face_normals[:, 2]) < 0.5)[0]
+    a = ObjectAsset("cylinder", "test", np.asarray(m.vertices), np.asarray(m.faces), np.full((len(m.faces), 3), 0.6),
+                    {"functional_side": side}, [np.asarray(m.vertices)], ("thumb", "index"))
+    return a.compute_mass_properties(500.0)
+
+
+def _finger_contact_oracle(h, r, i, f, mesh):
+    """Independent of the Warp kernels: NumPy FK of the finger's contact candidates, trimesh distances."""
+    pts, _ = h.points_numpy(r["root_pos"][i : i + 1], r["root_quat"][i : i + 1], r["q"][i : i + 1])
+    base = h.point_slices["contact"].start
+    sel = base + np.nonzero((h.contacts.finger == f) & np.isin(h.contacts.segment, [0, 1]))[0]
+    return trimesh.proximity.closest_point(mesh, pts[0, sel])[1].min()
+
+
+SHADOW_BOX_PINCH = pytest.mark.xfail(strict=True, reason="open (issue 3): on the 5 cm box pinch the Shadow thumb "
+                                     "ends on its side, ~4 mm from the surface with its pad candidates")
+
+
+@pytest.mark.parametrize("what,name", [("box", "inspire"), pytest.param("box", "shadow", marks=SHADOW_BOX_PINCH),
+                                       ("cylinder", "inspire"), ("cylinder", "shadow"), ("syringe", "inspire"), ("syringe", "shadow")])
+def test_most_grasps_touch_their_targets_without_penetrating(hands, name, what):
+    """The issue's bar on simple objects and a generated object with contacts from its labelled
+    regions: most grasps end with every designated finger within 2 mm of the surface, less than
+    1 mm of interpenetration and the joints within their limits."""
+    h = hands[name]
+    if what == "box":
+        asset, cs = box_asset(), pinch_contacts()
+    elif what == "cylinder":
+        asset = cylinder_asset()
+        cs = from_regions(asset)
+    else:
+        asset = generate_object(what, 0, 0)
+        cs = from_regions(asset)
+    r = Adapter(h, [asset], [cs], "cpu", AdaptConfig(num_samples=1024, iterations=300, seed=0)).run(8)
+    cd = np.nanmax(r["contact_distance"], axis=1)
+    ok = (cd < 0.002) & (r["penetration"] < 0.001) & (r["joint_violation"] <= 1e-6)
+    assert ok.mean() >= 0.5, (cd, r["penetration"])
+    # the reported contact distance against NumPy FK + trimesh on two grasps
+    mesh = asset.trimesh()
+    for i in range(2):
+        for f in np.nonzero(~np.isnan(r["contact_distance"][i]))[0]:
+            assert r["contact_distance"][i, f] == pytest.approx(_finger_contact_oracle(h, r, i, f, mesh), abs=2e-5)
