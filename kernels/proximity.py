@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .losses import GEOM_BOX, GEOM_CAPSULE, GEOM_CYLINDER, GEOM_SPHERE, signed_distance
+from .losses import GEOM_BOX, GEOM_CAPSULE, GEOM_CYLINDER, GEOM_SPHERE
 
 BIG = 1.0e6
 
