@@ -16,10 +16,10 @@ import argparse
 import json
 import platform
 import statistics
-import subprocess
 import time
 
 import numpy as np
+from bench_common import git_commit
 
 
 def _sync(device):
@@ -169,10 +169,7 @@ def main():
     import warp as wp
 
     rows = [bench_hand(h, args, device) for h in args.hands.split(",")]
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        commit = ""
+    commit = git_commit()
     info = {"device": wp.get_device(device).name if hasattr(wp.get_device(device), "name") else str(device),
             "device_alias": str(device), "date": time.strftime("%Y-%m-%d"), "commit": commit, "host": platform.node(), "rows": rows}
     print(f"\ndevice {info['device']} ({device}), {args.grasps} grasps, {args.samples} samples, commit {commit}")

@@ -15,10 +15,10 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
 import time
 
 import numpy as np
+from bench_common import git_commit
 
 
 def main():
@@ -111,10 +111,7 @@ def main():
     err = float(np.median(np.abs(ours_ray[both] - nd[both]))) if both.any() else float("nan")
     hit_agree = float(((ours_depth > 0) == ((nd > 0) & (nd < 1e3))).mean())
     rays_total = V * S * S
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        commit = ""
+    commit = git_commit()
     res = {"device": str(wp.get_device(device)), "views": V, "size": S, "commit": commit, "date": time.strftime("%Y-%m-%d"),
            "cordex_s": ours_s, "newton_s": newton_s, "cordex_rays_per_s": rays_total / ours_s, "newton_rays_per_s": rays_total / newton_s,
            "cordex_images_per_s": V / ours_s, "newton_images_per_s": V / newton_s, "speedup": newton_s / ours_s,

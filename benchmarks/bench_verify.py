@@ -21,11 +21,11 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import tempfile
 import time
 
 import numpy as np
+from bench_common import git_commit
 
 
 def _grasps(hand, asset, n, iterations, device):
@@ -107,10 +107,7 @@ def main():
 
     with tempfile.TemporaryDirectory() as tmp:
         rows = [bench_hand(h, args, device, tmp) for h in args.hands.split(",")]
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        commit = ""
+    commit = git_commit()
     dev = wp.get_device(device)
     info = {"device": getattr(dev, "name", str(device)), "device_alias": str(device), "date": time.strftime("%Y-%m-%d"),
             "commit": commit, "host": platform.node(), "cpu_count": os.cpu_count(), "rows": rows}
