@@ -58,6 +58,7 @@ class AdaptConfig:
     close_gap: float | None = 0.0005  # after optimising, close every finger until within this of the surface (None: off)
     close_step: float = 0.002  # radians: the smallest closing step (steps are conservative advancement, see _close_fingers)
     close_steps: int = 48  # at most this many closing steps
+    oversample: int = 1  # optimise this many times the grasps asked for and keep the lowest-energy ones per object
     weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
     alpha: float = DEFAULT_ALPHA
 
@@ -219,10 +220,24 @@ class Adapter:
 
     # ------------------------------------------------------------------ optimisation
     def run(self, per_object: int, iterations: int | None = None, capture: bool | None = None) -> dict:
-        """Optimise ``per_object`` grasps on every object; returns host arrays (see :func:`grasps.GraspSet`)."""
+        """Optimise ``per_object`` grasps on every object; returns host arrays (see :func:`grasps.GraspSet`).
+
+        With ``oversample`` k > 1, k x ``per_object`` grasps are optimised in the same launch and the
+        ``per_object`` of lowest final energy are kept for each object (the energy ranks grasps that
+        touch without penetrating well; it costs k times the work)."""
         cfg = self.cfg
         if iterations is not None:
             cfg.iterations = int(iterations)
+        k = max(1, int(cfg.oversample))
+        if k > 1:
+            res = self._optimise(per_object * k, capture)
+            keep = np.concatenate([o_idx[np.argsort(res["energy"][o_idx], kind="stable")[:per_object]]
+                                   for o_idx in (np.nonzero(res["object_index"] == o)[0] for o in range(len(self.assets)))])
+            return {key: v[keep] for key, v in res.items()}
+        return self._optimise(per_object, capture)
+
+    def _optimise(self, per_object: int, capture: bool | None) -> dict:
+        cfg = self.cfg
         self.timings = {}
         t_init = time.perf_counter()
         obj, rp, rq, q, hs, osel = self.initial_grasps(per_object)

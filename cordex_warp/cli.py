@@ -299,17 +299,19 @@ def contacts_from_regions(object_usd, out, k, seed, as_json):
 @click.option("--contacts", "contacts", multiple=True, required=True, help="Contacts file per object, same order.")
 @click.option("--num", default=16, show_default=True, help="Grasps per object.")
 @click.option("--iterations", default=600, show_default=True)
+@click.option("--oversample", default=1, show_default=True, type=click.IntRange(1, 64),
+              help="Optimise K x --num grasps per object and keep the --num of lowest energy.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--samples", default=2048, show_default=True, help="Object surface samples for the penetration term.")
 @click.option("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu).")
 @click.option("--annotations", default=None, help="Annotation file for an MJCF/URDF hand.")
 @click.option("--out", required=True, help="Output grasp set (.npz).")
 @json_option
-def adapt_cmd(hand, objects, contacts, num, iterations, seed, samples, device, annotations, out, as_json):
+def adapt_cmd(hand, objects, contacts, num, iterations, oversample, seed, samples, device, annotations, out, as_json):
     """Optimise NUM grasps per object against its contact candidates (physics-informed adaptation)."""
     from .adapt import AdaptConfig, adapt_files
 
-    cfg = AdaptConfig(iterations=iterations, seed=seed, num_samples=samples)
+    cfg = AdaptConfig(iterations=iterations, seed=seed, num_samples=samples, oversample=oversample)
     s = adapt_files(hand, list(objects), list(contacts), num, out, device=device, config=cfg, annotations=annotations)
     lines = [f"wrote {s['grasps']} {s['hand']} grasps to {out} in {s['seconds']} s ({s['grasps_per_s']} grasps/s on {s['device']})",
              f"  median contact distance {s['contact_distance_mm']:.2f} mm, penetration {s['penetration_mm']:.2f} mm, "
