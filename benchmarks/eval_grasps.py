@@ -1,0 +1,106 @@
+"""Grasp quality per category: adapt on every category's default object, verify, and check the verdicts.
+
+    python benchmarks/eval_grasps.py --grasps 24                       # both hands, all categories (CPU: ~15 min)
+    python benchmarks/eval_grasps.py --hands inspire --categories drill,hammer --reference-substeps 8
+
+Per hand and category: contacts from the labelled regions, ``--grasps`` adapted grasps (the
+default AdaptConfig, ``--iterations``, ``--oversample``); "ok" = every designated finger within
+2 mm of the surface with < 1 mm interpenetration; the batched Newton verification (default D(R,O)
+protocol) of the grasps and of the same grasps with the hand opened (bad controls); with
+``--reference-substeps S`` also the stable flags of MuJoCo C (its own collision detection, one
+grasp at a time, S substeps per step) as an independent check. This is an evaluation, not a timed
+benchmark; it prints a table and writes JSON (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+
+import numpy as np
+from bench_common import git_commit
+
+
+def evaluate(hand_name: str, category: str, args, folder: str) -> dict:
+    from cordex_warp.adapt import AdaptConfig, Adapter
+    from cordex_warp.contacts import from_regions
+    from cordex_warp.hands import export_hand, load_hand
+    from cordex_warp.objects import generate_object
+    from cordex_warp.scenes.object_usd import write_object_usd
+    from cordex_warp.verify import Verifier, VerifyConfig
+
+    t = time.time()
+    h = load_hand(hand_name)
+    hand_usd = os.path.join(folder, f"{hand_name}.usda")
+    if not os.path.exists(hand_usd):
+        export_hand(h, "usd", hand_usd)
+    a = generate_object(category, 0, 0)
+    obj_usd = os.path.join(folder, f"{a.name}.usda")
+    if not os.path.exists(obj_usd):
+        write_object_usd(a, obj_usd)
+    n = args.grasps
+    r = Adapter(h, [a], [from_regions(a)], args.device, AdaptConfig(iterations=args.iterations, seed=args.seed,
+                                                                     oversample=args.oversample)).run(n)
+    cd = np.nanmax(r["contact_distance"], axis=1)
+    ok = (cd < 0.002) & (r["penetration"] < 0.001) & (r["joint_violation"] <= 1e-6)
+    v = Verifier(h, hand_usd, obj_usd, a, 2 * n, VerifyConfig(**({"substeps": args.substeps} if args.substeps else {})), args.device)
+    q_open = np.repeat(h.open_pose[None], n, 0)
+    res = v.run(np.concatenate([r["root_pos"]] * 2), np.concatenate([r["root_quat"]] * 2), np.concatenate([r["q"], q_open]))
+    g, o = slice(0, n), slice(n, 2 * n)
+    row = {"hand": hand_name, "category": category, "grasps": n, "ok": float(ok.mean()),
+           "contact_mm": float(np.nanmedian(cd) * 1000), "penetration_mm": float(np.median(r["penetration"]) * 1000),
+           "stable": int(res["stable"][g].sum()), "functional": int(res["functional"][g].sum()),
+           "avoid": int(res["avoid_contact"][g].sum()), "success": int(res["success"][g].sum()),
+           "opened_success": int(res["success"][o].sum())}
+    if args.reference_substeps:
+        ref = Verifier(h, hand_usd, obj_usd, a, 1, VerifyConfig(backend="mujoco_cpu", substeps=args.reference_substeps), args.device)
+        cs = np.array([ref.run(r["root_pos"][i : i + 1], r["root_quat"][i : i + 1], r["q"][i : i + 1])["stable"][0] for i in range(n)])
+        ws = res["stable"][g]
+        row.update(reference_stable=int(cs.sum()), both_stable=int((cs & ws).sum()), agree=float(np.mean(cs == ws)))
+    row["seconds"] = round(time.time() - t, 1)
+    return row
+
+
+def main():
+    from cordex_warp.objects.categories import CATEGORIES
+    from cordex_warp.warp_setup import init_warp
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--hands", default="inspire,shadow")
+    ap.add_argument("--categories", default=",".join(sorted(CATEGORIES)))
+    ap.add_argument("--grasps", type=int, default=24)
+    ap.add_argument("--iterations", type=int, default=300)
+    ap.add_argument("--oversample", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--substeps", type=int, default=0, help="substeps of the batched verification (0: the protocol's 2)")
+    ap.add_argument("--reference-substeps", type=int, default=0, help="also run MuJoCo C with this many substeps (0: off)")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    args.device = init_warp(args.device)
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for hn in args.hands.split(","):
+            for cat in args.categories.split(","):
+                rows.append(evaluate(hn, cat, args, folder))
+                print(json.dumps(rows[-1]), flush=True)
+    cols = ["ok", "stable", "success", "opened_success"] + (["reference_stable", "both_stable", "agree"] if args.reference_substeps else [])
+    print(f"\ncommit {git_commit()}, {args.grasps} grasps per category, {args.iterations} iterations, oversample {args.oversample}")
+    print(f"{'hand':8s} {'category':13s} " + " ".join(f"{c:>14s}" for c in cols))
+    for r in rows:
+        print(f"{r['hand']:8s} {r['category']:13s} " + " ".join(f"{r[c]:14.2f}" if isinstance(r[c], float) else f"{r[c]:14d}" for c in cols))
+    for hn in args.hands.split(","):
+        sel = [r for r in rows if r["hand"] == hn]
+        print(f"{hn}: success {sum(r['success'] for r in sel)} / {sum(r['grasps'] for r in sel)}, opened controls judged "
+              f"successful {sum(r['opened_success'] for r in sel)}, mean ok {np.mean([r['ok'] for r in sel]):.2f}")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"commit": git_commit(), "date": time.strftime("%Y-%m-%d"), "args": vars(args) | {"device": str(args.device)},
+                       "rows": rows}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
