@@ -389,7 +389,8 @@ def _geom_moved_by(h) -> np.ndarray:
 
 
 def geom_core_points(h) -> np.ndarray:
-    """(geom, CORE_POINTS, 3) the core points of each primitive in its link frame (as the closing kernels)."""
+    """(geom, CORE_POINTS, 3) the core points of each primitive in its link frame, in the order of
+    :func:`cordex_warp.kernels.proximity.primitive_core_point` (its NumPy twin)."""
     from .kernels.proximity import CORE_POINTS
 
     out = np.zeros((len(h.geoms), CORE_POINTS, 3))
@@ -401,7 +402,7 @@ def geom_core_points(h) -> np.ndarray:
         elif geom.kind == "box":
             k = np.arange(8)
             corners = np.stack([1 - 2 * (k % 2), 1 - 2 * ((k // 2) % 2), 1 - 2 * (k // 4)], 1) * size
-            faces = np.concatenate([np.diag(size), -np.diag(size)])
+            faces = np.stack([sign * size[a] * np.eye(3)[a] for a in range(3) for sign in (1.0, -1.0)])  # +x, -x, +y, ...
             local = np.concatenate([corners, faces])[:CORE_POINTS]
         else:
             local = np.zeros((CORE_POINTS, 3))

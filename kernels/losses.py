@@ -457,6 +457,8 @@ def _finger_distances(
     # Model:
     mesh_ids: wp.array(dtype=wp.uint64),
     cand_pos: wp.array3d(dtype=wp.vec3),
+    cand_start: wp.array(dtype=wp.int32),  # per finger, its range in cand_idx
+    cand_idx: wp.array(dtype=wp.int32),  # hand point indices of the fingers' contact candidates
     # Data in:
     grasp_object: wp.array(dtype=wp.int32),
     hand_sel: wp.array2d(dtype=wp.int32),
@@ -465,46 +467,32 @@ def _finger_distances(
     # Data out:
     surface: wp.array2d(dtype=float),
     target: wp.array2d(dtype=float),
+    contact: wp.array2d(dtype=float),
 ):
     n, f = wp.tid()
     o = grasp_object[n]
+    mesh = mesh_ids[o]
     h = point_pos[n, hand_sel[n, f]]
-    q = wp.mesh_query_point_no_sign(mesh_ids[o], h, MAX_QUERY)
+    q = wp.mesh_query_point_no_sign(mesh, h, MAX_QUERY)
     d = float(-1.0)
     if q.result:
-        d = wp.length(h - wp.mesh_eval_position(mesh_ids[o], q.face, q.u, q.v))
+        d = wp.length(h - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
     surface[n, f] = d
     k = obj_sel[n, f]
     target[n, f] = -1.0
     if k >= 0:
         target[n, f] = wp.length(h - cand_pos[o, f, k])
-
-
-@wp.kernel
-def _finger_contact(
-    # Model:
-    mesh_ids: wp.array(dtype=wp.uint64),
-    cand_start: wp.array(dtype=wp.int32),  # per finger, its range in cand_idx
-    cand_idx: wp.array(dtype=wp.int32),  # hand point indices of the fingers' contact candidates
-    # Data in:
-    grasp_object: wp.array(dtype=wp.int32),
-    point_pos: wp.array2d(dtype=wp.vec3),
-    # Data out:
-    contact: wp.array2d(dtype=float),
-):
-    n, f = wp.tid()
-    mesh = mesh_ids[grasp_object[n]]
     best = float(MAX_QUERY)
     for i in range(cand_start[f], cand_start[f + 1]):
         best = wp.min(best, surface_distance(mesh, point_pos[n, cand_idx[i]]))
     contact[n, f] = best
 
 
-def grasp_metrics(m: EnergyModel, d: EnergyData, cand_start=None, cand_idx=None) -> dict:
+def grasp_metrics(m: EnergyModel, d: EnergyData, cand_start, cand_idx) -> dict:
     """Per grasp, after :func:`grasp_energy`: deepest interpenetration (both ways), and per finger
-    the distance of its resolved hand point to the surface and to its target (-1 where none); with
-    the fingers' contact candidates (``cand_start``, ``cand_idx``), also ``contact``: the distance
-    to the surface of the closest candidate point of each finger (where the finger touches)."""
+    the distance of its resolved hand point to the surface and to its target (-1 where none), and
+    ``contact``: the distance to the surface of the closest of the finger's contact candidates
+    (``cand_start``, ``cand_idx``: where the finger touches)."""
     n, dev, o = d.fk.num_grasps, m.hand.device, m.objects
     pen = wp.zeros(n, dtype=float, device=dev)
     wp.launch(_max_object_in_hand, dim=(n, o.num_samples), inputs=[m.geom_link, m.geom_kind, m.geom_pose, m.geom_size,
@@ -512,13 +500,7 @@ def grasp_metrics(m: EnergyModel, d: EnergyData, cand_start=None, cand_idx=None)
     if m.num_spheres:
         wp.launch(_max_hand_in_object, dim=(n, m.num_spheres), inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius,
                   d.grasp_object, d.fk.point_pos], outputs=[pen], device=dev)
-    surface = wp.zeros((n, m.num_fingers), dtype=float, device=dev)
-    target = wp.zeros((n, m.num_fingers), dtype=float, device=dev)
-    wp.launch(_finger_distances, dim=(n, m.num_fingers), inputs=[o.mesh_ids, m.cand_pos, d.grasp_object, d.hand_sel, d.obj_sel,
-              d.fk.point_pos], outputs=[surface, target], device=dev)
-    out = {"penetration": pen, "surface": surface, "target": target}
-    if cand_start is not None:
-        out["contact"] = wp.zeros((n, m.num_fingers), dtype=float, device=dev)
-        wp.launch(_finger_contact, dim=(n, m.num_fingers), inputs=[o.mesh_ids, cand_start, cand_idx, d.grasp_object, d.fk.point_pos],
-                  outputs=[out["contact"]], device=dev)
-    return out
+    surface, target, contact = (wp.zeros((n, m.num_fingers), dtype=float, device=dev) for _ in range(3))
+    wp.launch(_finger_distances, dim=(n, m.num_fingers), inputs=[o.mesh_ids, m.cand_pos, cand_start, cand_idx, d.grasp_object,
+              d.hand_sel, d.obj_sel, d.fk.point_pos], outputs=[surface, target, contact], device=dev)
+    return {"penetration": pen, "surface": surface, "target": target, "contact": contact}

@@ -170,10 +170,11 @@ def _actuator_clearance(
     x = wp.transform_point(X, p)
     # a bounded query with the face-normal sign: cheap, and exact where it matters (near the surface);
     # a core point deeper inside than the range counts as clear (only a start already deep in the object)
+    mesh = mesh_ids[grasp_object[n]]
     d = float(CLEARANCE_RANGE)
-    q = wp.mesh_query_point_sign_normal(mesh_ids[grasp_object[n]], x, CLEARANCE_RANGE)
+    q = wp.mesh_query_point_sign_normal(mesh, x, CLEARANCE_RANGE)
     if q.result:
-        c = wp.mesh_eval_position(mesh_ids[grasp_object[n]], q.face, q.u, q.v)
+        c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
         d = wp.min(q.sign * wp.length(x - c) - r, CLEARANCE_RANGE)
     for a in range(geom_moved_by.shape[1]):
         if geom_moved_by[g, a] != 0:
@@ -222,6 +223,7 @@ def actuator_clearance(mesh_ids, geoms: dict, grasp_object, link_pose, dist):
 def advance_fingers(tables: dict, dist, min_step: float, gap: float, q):
     """One closing step: every closing actuator whose moved primitives are all farther than ``gap``
     from the object advances along its closing direction by the clearance left over the gap divided
-    by its lever bound (``tables["lever"]``, see :func:`closing_levers`), at least ``min_step``."""
+    by its lever bound (``tables["lever"]``, see :func:`closing_levers`), at least ``min_step``; one
+    whose primitives are inside the object moves back by the depth plus the gap over the same bound."""
     wp.launch(_advance_fingers, dim=q.shape, inputs=[tables["close_direction"], tables["lever"], tables["lower"], tables["upper"],
               float(min_step), float(gap), dist], outputs=[q], device=q.device)

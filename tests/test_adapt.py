@@ -15,6 +15,7 @@ from cordex_warp.contacts import ContactSet, from_regions
 from cordex_warp.errors import CordexError
 from cordex_warp.grasps import load_grasps
 from cordex_warp.kernels.losses import TERMS, energy_and_gradient, energy_data
+from cordex_warp.kernels.proximity import primitive_core_point
 from cordex_warp.objects import generate_object
 from cordex_warp.objects.asset import ObjectAsset
 from cordex_warp.scenes.object_usd import write_object_usd
@@ -343,3 +344,26 @@ def test_oversampling_keeps_the_lowest_energy_grasps_of_each_object(hands):
         e = np.sort(full["energy"][full["object_index"] == o])[:3]
         np.testing.assert_array_equal(np.sort(kept["energy"][kept["object_index"] == o]), e)
     assert all(len(v) == 6 for v in kept.values())
+
+
+@wp.kernel
+def _core_points_kernel(kind: wp.array(dtype=wp.int32), size: wp.array(dtype=wp.vec3), out: wp.array2d(dtype=wp.vec3)):
+    g, k = wp.tid()
+    p, r = primitive_core_point(kind[g], size[g], k)
+    out[g, k] = p
+
+
+def test_numpy_core_points_match_the_closing_kernels(hands):
+    """The lever bounds of the closing step are computed on the NumPy twin of the kernels' core points."""
+    from cordex_warp.adapt import geom_core_points
+    from cordex_warp.kernels.losses import geom_arrays
+    from cordex_warp.kernels.proximity import CORE_POINTS
+    from cordex_warp.transforms import quat_to_mat
+
+    for h in hands.values():
+        ga = geom_arrays(h.geoms, "cpu")
+        out = wp.zeros((len(h.geoms), CORE_POINTS), dtype=wp.vec3, device="cpu")
+        wp.launch(_core_points_kernel, dim=out.shape, inputs=[ga["kind"], ga["size"]], outputs=[out], device="cpu")
+        local = out.numpy().astype(np.float64)
+        expect = np.stack([local[g] @ quat_to_mat(geom.pose.q).T + geom.pose.p for g, geom in enumerate(h.geoms)])
+        np.testing.assert_allclose(geom_core_points(h), expect, atol=1e-6)
