@@ -46,20 +46,33 @@ def evaluate(hand_name: str, category: str, args, folder: str) -> dict:
                                                                      oversample=args.oversample)).run(n)
     cd = np.nanmax(r["contact_distance"], axis=1)
     ok = (cd < 0.002) & (r["penetration"] < 0.001) & (r["joint_violation"] <= 1e-6)
-    v = Verifier(h, hand_usd, obj_usd, a, 2 * n, VerifyConfig(**({"substeps": args.substeps} if args.substeps else {})), args.device)
+    v = Verifier(h, hand_usd, obj_usd, a, 3 * n, VerifyConfig(**({"substeps": args.substeps} if args.substeps else {})), args.device)
     q_open = np.repeat(h.open_pose[None], n, 0)
-    res = v.run(np.concatenate([r["root_pos"]] * 2), np.concatenate([r["root_quat"]] * 2), np.concatenate([r["q"], q_open]))
-    g, o = slice(0, n), slice(n, 2 * n)
+    # moved away: the palm 5 cm further from the object's centre than in the grasp
+    rp = r["root_pos"]
+    away = rp + 0.05 * rp / np.maximum(np.linalg.norm(rp, axis=1, keepdims=True), 1e-9)
+    res = v.run(np.concatenate([rp, rp, away]), np.concatenate([r["root_quat"]] * 3), np.concatenate([r["q"], q_open, r["q"]]))
+    g, o, w = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
+    pen = res["penetration"]
     row = {"hand": hand_name, "category": category, "grasps": n, "ok": float(ok.mean()),
            "contact_mm": float(np.nanmedian(cd) * 1000), "penetration_mm": float(np.median(r["penetration"]) * 1000),
            "stable": int(res["stable"][g].sum()), "functional": int(res["functional"][g].sum()),
            "avoid": int(res["avoid_contact"][g].sum()), "success": int(res["success"][g].sum()),
-           "opened_success": int(res["success"][o].sum())}
+           "opened_success": int(res["success"][o].sum()), "away_success": int(res["success"][w].sum()),
+           # initial penetration (mm) of the grasps judged successful, adapted and opened, for choosing a limit
+           "success_penetration_mm": np.round(pen[g][res["success"][g]] * 1000, 2).tolist(),
+           "opened_success_penetration_mm": np.round(pen[o][res["success"][o]] * 1000, 2).tolist()}
+    for lim in (1, 2, 3, 5):
+        row[f"success_pen{lim}"] = int((res["success"][g] & (pen[g] <= lim * 1e-3)).sum())
+        row[f"opened_success_pen{lim}"] = int((res["success"][o] & (pen[o] <= lim * 1e-3)).sum())
     if args.reference_substeps:
         ref = Verifier(h, hand_usd, obj_usd, a, 1, VerifyConfig(backend="mujoco_cpu", substeps=args.reference_substeps), args.device)
         cs = np.array([ref.run(r["root_pos"][i : i + 1], r["root_quat"][i : i + 1], r["q"][i : i + 1])["stable"][0] for i in range(n)])
         ws = res["stable"][g]
-        row.update(reference_stable=int(cs.sum()), both_stable=int((cs & ws).sum()), agree=float(np.mean(cs == ws)))
+        row.update(reference_stable=int(cs.sum()), both_stable=int((cs & ws).sum()), agree=float(np.mean(cs == ws)),
+                   # per adapted grasp, for any penetration limit after the fact
+                   per_grasp={"penetration_mm": np.round(pen[g] * 1000, 2).tolist(), "stable": ws.tolist(),
+                              "reference_stable": cs.tolist(), "success": res["success"][g].tolist()})
     row["seconds"] = round(time.time() - t, 1)
     return row
 
@@ -87,7 +100,7 @@ def main():
             for cat in args.categories.split(","):
                 rows.append(evaluate(hn, cat, args, folder))
                 print(json.dumps(rows[-1]), flush=True)
-    cols = ["ok", "stable", "success", "opened_success"] + (["reference_stable", "both_stable", "agree"] if args.reference_substeps else [])
+    cols = ["ok", "stable", "success", "opened_success", "away_success", "success_pen2", "opened_success_pen2"] + (["reference_stable", "both_stable", "agree"] if args.reference_substeps else [])
     print(f"\ncommit {git_commit()}, {args.grasps} grasps per category, {args.iterations} iterations, oversample {args.oversample}")
     print(f"{'hand':8s} {'category':13s} " + " ".join(f"{c:>14s}" for c in cols))
     for r in rows:
@@ -95,7 +108,9 @@ def main():
     for hn in args.hands.split(","):
         sel = [r for r in rows if r["hand"] == hn]
         print(f"{hn}: success {sum(r['success'] for r in sel)} / {sum(r['grasps'] for r in sel)}, opened controls judged "
-              f"successful {sum(r['opened_success'] for r in sel)}, mean ok {np.mean([r['ok'] for r in sel]):.2f}")
+              f"successful {sum(r['opened_success'] for r in sel)}, moved away {sum(r['away_success'] for r in sel)}; "
+              + ", ".join(f"<= {k} mm: {sum(r[f'success_pen{k}'] for r in sel)} vs {sum(r[f'opened_success_pen{k}'] for r in sel)}"
+                          for k in (1, 2, 3, 5)) + f", mean ok {np.mean([r['ok'] for r in sel]):.2f}")
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"commit": git_commit(), "date": time.strftime("%Y-%m-%d"), "args": vars(args) | {"device": str(args.device)},

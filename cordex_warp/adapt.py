@@ -311,7 +311,8 @@ class Adapter:
     def _close_fingers(self, d: EnergyData, use_graph: bool = False):
         """Close the hand: every closing actuator advances along its closing direction until something
         it moves is within ``close_gap`` of the object (or it reaches its limit); one whose links
-        are inside the object backs off the same way until they are clear.
+        are inside the object backs off the same way until they are clear, unless backing off takes
+        them deeper (the object behind the finger: then it stays where it was).
 
         Conservative advancement: each step an actuator moves by its clearance over the gap divided by
         a bound on how fast the primitives it moves approach anything (its lever, which counts the
@@ -328,12 +329,15 @@ class Adapter:
         if not hasattr(self, "_close_tables"):
             self._close_tables = self._closing_tables()
         t = self._close_tables
-        dist = wp.empty((d.fk.num_grasps, self.hand.dof), dtype=float, device=self.device)
+        shape = (d.fk.num_grasps, self.hand.dof)
+        dist = wp.empty(shape, dtype=float, device=self.device)
+        backed, backed_from = wp.zeros(shape, dtype=float, device=self.device), wp.zeros(shape, dtype=float, device=self.device)
+        frozen = wp.zeros(shape, dtype=wp.int32, device=self.device)
 
         def step():
             forward_kinematics(self.model.hand, d.fk)
             actuator_clearance(self.objects.mesh_ids, t["geoms"], d.grasp_object, d.fk.link_pose, dist)
-            advance_fingers(t, dist, cfg.close_step, cfg.close_gap, d.fk.q)
+            advance_fingers(t, dist, cfg.close_step, cfg.close_gap, d.fk.q, backed, backed_from, frozen)
 
         _repeat(step, cfg.close_steps, use_graph, self.device)
 

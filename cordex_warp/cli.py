@@ -332,7 +332,8 @@ def adapt_cmd(hand, objects, contacts, num, iterations, oversample, seed, sample
 @click.option("--epsilon", default=0.001, show_default=True, help="Functional tolerance, m.")
 @click.option("--max-displacement", default=0.02, show_default=True, help="Stability threshold, m.")
 @click.option("--max-rotation", default=None, type=float, help="Optional rotation threshold, degrees.")
-@click.option("--max-penetration", default=None, type=float, help="Optional initial-penetration threshold, m.")
+@click.option("--max-penetration", default=0.003, show_default=True, type=float,
+              help="Initial-penetration threshold, m (both ways; a negative value reports without judging).")
 @click.option("--force-scale", default=0.5, show_default=True, help="Push force in N per kg of object mass.")
 @click.option("--close-steps", default=100, show_default=True)
 @click.option("--push-steps", default=100, show_default=True)
@@ -349,7 +350,7 @@ def verify_cmd(grasps, out, device, batch, hand, mode, epsilon, max_displacement
     except ValueError:
         raise CordexError(f"--record {record}", "expected comma-separated grasp indices") from None
     cfg = VerifyConfig(mode=mode, functional_epsilon=epsilon, max_displacement=max_displacement,
-                       max_rotation_deg=max_rotation, max_penetration=max_penetration, force_scale=force_scale, close_steps=close_steps,
+                       max_rotation_deg=max_rotation, max_penetration=None if max_penetration < 0 else max_penetration, force_scale=force_scale, close_steps=close_steps,
                        push_steps=push_steps)
     t0 = time.perf_counter()
 

@@ -20,9 +20,11 @@ stays under 2 cm in every direction (rotation reported, optional threshold). Fun
 designated finger (its distal and middle links) is within ``functional_epsilon`` (1 mm) of the
 functional region after closing. Avoidance contact if any hand primitive comes within
 ``avoid_margin`` (1 mm) of an avoidance region after closing or after any push. Success =
-stable and functional and no avoidance contact (and, if ``max_penetration`` is set, an initial
-penetration within it). Initial penetration: the deepest object surface sample inside a hand
-primitive at the grasp pose as given.
+stable and functional and no avoidance contact and an initial penetration within
+``max_penetration`` (3 mm; ``None`` reports it without judging, as D(R,O)). Initial penetration,
+at the grasp pose as given, both ways: the deepest object surface sample inside a hand primitive
+and the deepest point of a hand primitive inside the object (its core points against the object
+mesh, winding-number sign).
 
 Results file (``.npz``, readable with NumPy alone): ``meta`` (JSON: format "cordex-verify",
 version, protocol, directions, hand, fingers, grasp file and its SHA-256, objects), and per grasp
@@ -74,7 +76,10 @@ class VerifyConfig:
     force_scale: float = 0.5  # push force in N per kg of object mass
     max_displacement: float = 0.02  # m
     max_rotation_deg: float | None = None  # None: rotation is reported, not judged
-    max_penetration: float | None = None  # m; None: initial penetration is reported, not judged (as D(R,O))
+    # m; None: reported, not judged (as D(R,O)). A hand that starts deeper than 3 mm (about 40 % of
+    # the thinnest fingertip's radius) passes through the object rather than touching it: such
+    # starts trap the object in the simulation (opened hands then "hold" it; benchmarks/NOTES_verify.md)
+    max_penetration: float | None = 0.003
     functional_epsilon: float = 0.001  # m
     avoid_margin: float = 0.001  # m
     ke: float = 1000.0  # joint drive stiffness, N m / rad
@@ -237,6 +242,9 @@ class Verifier:
         self.has_set = [bool((s == k).any()) for k in range(3)]
         self._samples = {"pos": wp.array(p.astype(np.float32), dtype=wp.vec3, device=self.device),
                          "set": wp.array(s, dtype=wp.int32, device=self.device)}
+        self._mesh = wp.Mesh(points=wp.array(asset.vertices.astype(np.float32), dtype=wp.vec3, device=self.device),
+                             indices=wp.array(asset.faces.astype(np.int32).reshape(-1), dtype=wp.int32, device=self.device),
+                             support_winding_number=True)
         self._graph = None
 
     # ---------------------------------------------------------------- set-up
@@ -317,6 +325,12 @@ class Verifier:
                              state.body_q, self.worlds, 3)
         return d.numpy()
 
+    def _hand_in_object(self, state) -> np.ndarray:
+        from .kernels.proximity import hand_in_object_depth
+
+        return hand_in_object_depth(self._mesh.id, self._geoms, self.tables.bodies_per_world, self.tables.object_body,
+                                    state.body_q, self.worlds).numpy()
+
     def _object_pose(self, state) -> np.ndarray:
         bq = state.body_q.numpy().reshape(self.worlds, self.tables.bodies_per_world, 7)
         return bq[:, self.tables.object_body].astype(np.float64)
@@ -355,7 +369,8 @@ class Verifier:
         Qg = self._world_q(rp, rq, q_grasp)
         self.scratch.joint_q.assign(Qg.reshape(-1).astype(np.float32))
         newton.eval_fk(m, self.scratch.joint_q, self.scratch.joint_qd, self.scratch)
-        pen = np.maximum(0.0, -self._proximity(self.scratch)[:, SET_SURFACE, -1])
+        pen = np.maximum(-self._proximity(self.scratch)[:, SET_SURFACE, -1], self._hand_in_object(self.scratch))
+        pen = np.maximum(pen, 0.0)
 
         # reset: opened hand, object at rest, drive targets, solver warm start
         Q0 = self._world_q(rp, rq, q_start)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .losses import GEOM_BOX, GEOM_CAPSULE, GEOM_CYLINDER, GEOM_SPHERE
+from .losses import GEOM_BOX, GEOM_CAPSULE, GEOM_CYLINDER, GEOM_SPHERE, signed_distance
 
 BIG = 1.0e6
 
@@ -194,19 +194,31 @@ def _advance_fingers(
     dist: wp.array2d(dtype=float),
     # Data out:
     q: wp.array2d(dtype=float),
+    backed: wp.array2d(dtype=float),  # (grasp, actuator): the last back-off step taken (0: none)
+    backed_from: wp.array2d(dtype=float),  # the clearance before it
+    frozen: wp.array2d(dtype=wp.int32),  # 1: this actuator stays where it is
 ):
     n, a = wp.tid()
     c = close_direction[a]
-    if c != 0.0:  # only the closing actuators move
+    if c != 0.0 and frozen[n, a] == 0:  # only the closing actuators move
         d = dist[n, a]
-        if d > gap:
+        b = backed[n, a]
+        backed[n, a] = 0.0
+        if b != 0.0 and d < backed_from[n, a]:
+            # backing off went deeper (the object is behind the finger, not in front): undo it and stop
+            q[n, a] = wp.clamp(q[n, a] - b, lower[a], upper[a])
+            frozen[n, a] = 1
+        elif d > gap:
             # conservative advancement: no core point moves farther than the clearance left over the gap
             step = wp.max((d - gap) / lever[a], min_step)
             q[n, a] = wp.clamp(q[n, a] + step * c, lower[a], upper[a])
         elif d < 0.0:
             # penetrating: back off towards the gap, by no more than the depth plus the gap
             step = wp.max((gap - d) / lever[a], min_step)
-            q[n, a] = wp.clamp(q[n, a] - step * c, lower[a], upper[a])
+            q0 = q[n, a]
+            q[n, a] = wp.clamp(q0 - step * c, lower[a], upper[a])
+            backed[n, a] = q[n, a] - q0
+            backed_from[n, a] = d
 
 
 def actuator_clearance(mesh_ids, geoms: dict, grasp_object, link_pose, dist):
@@ -220,10 +232,50 @@ def actuator_clearance(mesh_ids, geoms: dict, grasp_object, link_pose, dist):
     return dist
 
 
-def advance_fingers(tables: dict, dist, min_step: float, gap: float, q):
+def advance_fingers(tables: dict, dist, min_step: float, gap: float, q, backed, backed_from, frozen):
     """One closing step: every closing actuator whose moved primitives are all farther than ``gap``
     from the object advances along its closing direction by the clearance left over the gap divided
     by its lever bound (``tables["lever"]``, see :func:`closing_levers`), at least ``min_step``; one
-    whose primitives are inside the object moves back by the depth plus the gap over the same bound."""
+    whose primitives are inside the object moves back by the depth plus the gap over the same bound,
+    and if that leaves it deeper (the object lies behind the finger) the step is undone and the
+    actuator stays (``frozen``). ``backed``, ``backed_from`` (zeros) and ``frozen`` (zeros), all
+    (grasp, actuator), carry this between steps."""
     wp.launch(_advance_fingers, dim=q.shape, inputs=[tables["close_direction"], tables["lever"], tables["lower"], tables["upper"],
-              float(min_step), float(gap), dist], outputs=[q], device=q.device)
+              float(min_step), float(gap), dist], outputs=[q, backed, backed_from, frozen], device=q.device)
+
+
+# ----------------------------------------------------------------------------------- hand inside the object (verify)
+@wp.kernel
+def _hand_in_object_depth(
+    # Model:
+    mesh: wp.uint64,  # the object's mesh (object frame, built with winding-number support)
+    geom_body: wp.array(dtype=wp.int32),  # body index within a world
+    geom_kind: wp.array(dtype=wp.int32),
+    geom_pose: wp.array(dtype=wp.transform),  # in the body frame
+    geom_size: wp.array(dtype=wp.vec3),
+    bodies_per_world: int,
+    object_body: int,
+    # Data in:
+    body_q: wp.array(dtype=wp.transform),
+    # Data out:
+    depth: wp.array(dtype=float),  # (world,), initialised to 0
+):
+    w, g, k = wp.tid()
+    base = w * bodies_per_world
+    p, r = primitive_core_point(geom_kind[g], geom_size[g], k)
+    x = wp.transform_point(wp.transform_multiply(body_q[base + geom_body[g]], geom_pose[g]), p)
+    xo = wp.transform_point(wp.transform_inverse(body_q[base + object_body]), x)
+    d = signed_distance(mesh, xo)  # negative inside
+    wp.atomic_max(depth, w, r - d)
+
+
+def hand_in_object_depth(mesh_id, geoms: dict, bodies_per_world: int, object_body: int, body_q, num_worlds: int):
+    """(world,) deepest point of the hand's primitives inside the object (0 if none): over each
+    primitive's core points (:func:`primitive_core_point`), its radius minus the winding-number
+    signed distance of the core point to the object mesh."""
+    dev = body_q.device
+    depth = wp.zeros(num_worlds, dtype=float, device=dev)
+    wp.launch(_hand_in_object_depth, dim=(num_worlds, geoms["body"].shape[0], CORE_POINTS),
+              inputs=[wp.uint64(mesh_id), geoms["body"], geoms["kind"], geoms["pose"], geoms["size"], bodies_per_world,
+                      object_body, body_q], outputs=[depth], device=dev)
+    return depth

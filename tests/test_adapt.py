@@ -269,6 +269,18 @@ def test_closing_brings_every_closing_joint_to_contact_or_its_limit(hands):
     assert checked > 0
 
 
+def test_closing_never_leaves_a_grasp_deeper_in_the_object(hands):
+    """Backing a finger off only helps when the object is in front of it: with the object behind it
+    (the Inspire thumb's back against a spray bottle), opening drove it 2 cm in; the closing must
+    not make any grasp's interpenetration worse than the optimiser left it."""
+    a = generate_object("spray_bottle", 0, 0)
+    cfg = lambda gap: AdaptConfig(num_samples=1024, iterations=300, seed=0, close_gap=gap)  # noqa: E731
+    before = Adapter(hands["inspire"], [a], [from_regions(a)], "cpu", cfg(None)).run(8)
+    after = Adapter(hands["inspire"], [a], [from_regions(a)], "cpu", cfg(AdaptConfig.close_gap)).run(8)
+    np.testing.assert_array_equal(before["root_pos"], after["root_pos"])  # the same optimisation
+    assert (after["penetration"] <= before["penetration"] + 1.0e-3).all(), (before["penetration"], after["penetration"])
+
+
 def _chain(h, link):
     out = []
     while link > 0:

@@ -170,11 +170,15 @@ def test_functional_and_avoidance_regions_are_judged(hands, exported, bar):
     assert "avoid_contact" in out["finger_on_avoid"]["failure"][0]
     assert not out["functional_elsewhere"]["functional"][0] and "not_functional" in out["functional_elsewhere"]["failure"][0]
     assert np.all(out["clean"]["finger_distance"][0][[h.fingers.index("thumb"), h.fingers.index("index")]] <= 0.001)
-    # the hand pushed 1 cm into the bar: reported always, judged only with max_penetration
+    # the hand pushed 1 cm into the bar: judged by default (3 mm), reported only with max_penetration=None
     deep = rp[:1] + np.array([[0.0, -0.01, 0.0]])
-    strict = Verifier(h, exported[("inspire", "usd")], bar[1], cases["clean"], 1, VerifyConfig(**SHORT, max_penetration=0.002),
-                      "cpu").run(deep, rq[:1], q[:1])
+    strict = Verifier(h, exported[("inspire", "usd")], bar[1], cases["clean"], 1, cfg, "cpu").run(deep, rq[:1], q[:1])
     assert strict["penetration"][0] > 0.005 and not strict["success"][0] and "penetration" in strict["failure"][0]
+    lenient = Verifier(h, exported[("inspire", "usd")], bar[1], cases["clean"], 1, VerifyConfig(**SHORT, max_penetration=None),
+                       "cpu").run(deep, rq[:1], q[:1])
+    assert "penetration" not in lenient["failure"][0] and lenient["penetration"][0] == strict["penetration"][0]
+    # the hand's own depth in the bar counts (analytic box oracle over the primitives' cores)
+    assert strict["penetration"][0] >= -hand_box_clearance(h, deep[0], rq[0], q[0]) - 5e-4
 
 
 def _grasp_file(path, h, object_usd, rp, rq, q):
