@@ -315,7 +315,8 @@ def _finger_contact_oracle(h, r, i, f, mesh):
 
 
 SHADOW_BOX_PINCH = pytest.mark.xfail(strict=True, reason="open (issue 3): on the 5 cm box pinch the Shadow thumb "
-                                     "ends on its side, ~4 mm from the surface with its pad candidates")
+                                     "ends 1.6-3.1 mm from the surface with its pad candidates, the index 2-3 cm "
+                                     "from its targets")
 
 
 @pytest.mark.parametrize("what,name", [("box", "inspire"), pytest.param("box", "shadow", marks=SHADOW_BOX_PINCH),

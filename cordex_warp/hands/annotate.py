@@ -20,6 +20,13 @@ def _ring_dir(angle_deg: float, palmar=np.array([0.0, -1.0, 0.0])) -> np.ndarray
     return np.cos(a) * palmar + np.sin(a) * side
 
 
+# Candidates on the distal link's pad: grasps touch it mostly near the tip and up to ~70 degrees
+# to the side of the pad's centre line (measured on the Inspire spray-bottle and drill grasps: with
+# only +-35 degrees at 25 / 60 % of the length, a distal link touching the trigger had its nearest
+# candidate 3-8 mm off the surface).
+DISTAL_PAD = {"fractions": (0.25, 0.5, 0.75), "angles": (-50.0, -25.0, 0.0, 25.0, 50.0)}
+
+
 def capsule_contacts(
     link: int, radius: float, length: float, finger: int, segment: str,
     fractions=(0.3, 0.6, 0.9), angles=(-35.0, 0.0, 35.0), pad_angles=(),

@@ -32,7 +32,7 @@ import numpy as np
 
 from ..errors import CordexError, read_versioned_json
 from ..transforms import Pose
-from .annotate import capsule_contacts, capsule_spheres
+from .annotate import DISTAL_PAD, capsule_contacts, capsule_spheres
 from .model import FINGERS, SEGMENTS, Geom, HandModel, Joint, Link, PointSet
 
 FORMAT = "cordex-hand-annotations"
@@ -112,7 +112,7 @@ def apply_annotations(name, links: list[Link], joints: list[Joint], geoms: list[
             mseg.pos = np.concatenate([mseg.pos[:, :2], mseg.pos[:, 2:] * np.linalg.norm(d_in_m)], 1)
             contacts.append(_segment_points(mseg, [0, 0, 0], d_in_m, palmar))
             tip_axis = tip - r_d * np.asarray(palmar) / np.linalg.norm(palmar)
-            dseg = capsule_contacts(dl, r_d, 1.0, fi, "distal", fractions=(0.25, 0.6))
+            dseg = capsule_contacts(dl, r_d, 1.0, fi, "distal", **DISTAL_PAD)
             dseg.pos = np.concatenate([dseg.pos[:, :2], dseg.pos[:, 2:] * np.linalg.norm(tip_axis)], 1)
             contacts.append(_segment_points(dseg, [0, 0, 0], tip_axis, palmar))
     if ann.get("contacts", "auto") != "auto":

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..transforms import Pose, axis_angle_quat, mat_to_quat
-from .annotate import capsule_contacts, capsule_spheres, face_grid, fingertip_pad
+from .annotate import DISTAL_PAD, capsule_contacts, capsule_spheres, face_grid, fingertip_pad
 from .model import FINGERS, Geom, HandModel, Joint, Link, PointSet
 
 _DENSITY = 1000.0  # kg/m^3, for link masses from capsule volumes
@@ -65,7 +65,7 @@ class HandBuilder:
         ml, mr, mlen = middle
         dl, dr, dlen = distal
         self.contacts.append(capsule_contacts(ml, mr, mlen, fi, "middle"))
-        self.contacts.append(capsule_contacts(dl, dr, dlen, fi, "distal", fractions=(0.25, 0.6), pad_angles=(30.0, 60.0)))
+        self.contacts.append(capsule_contacts(dl, dr, dlen, fi, "distal", pad_angles=(30.0, 60.0), **DISTAL_PAD))
         self.tips[finger] = fingertip_pad(dl, tip_radius, tip_length - tip_radius, fi)
 
     def build(self, description: str) -> HandModel:
