@@ -6,7 +6,9 @@
 Per hand and category: contacts from the labelled regions, ``--grasps`` adapted grasps (the
 default AdaptConfig, ``--iterations``, ``--oversample``); "ok" = every designated finger within
 2 mm of the surface with < 1 mm interpenetration; the batched Newton verification (default D(R,O)
-protocol) of the grasps and of the same grasps with the hand opened (bad controls); with
+protocol) of the grasps and of two bad controls of each (the hand fully opened at the same root
+pose; the grasp moved 5 cm further from the object's centre), with the successes under several
+initial-penetration limits; with
 ``--reference-substeps S`` also the stable flags of MuJoCo C (its own collision detection, one
 grasp at a time, S substeps per step) as an independent check. This is an evaluation, not a timed
 benchmark; it prints a table and writes JSON (``--out``).
