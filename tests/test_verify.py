@@ -231,6 +231,7 @@ def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path)
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert ma["protocol"]["close_steps"] == SHORT["close_steps"] and ma["directions"] == ["+x", "+y", "+z", "-x", "-y", "-z"]
+    assert ma["protocol"]["max_penetration"] == 0.003  # judged by default, written into the results
     assert list(a["success"]) == [True, False, False] and a["failure"][1].startswith("unstable")
     # the recording plays back in the viewer, with the object
     from cordex_warp.viewer import build_view
@@ -244,6 +245,12 @@ def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path)
     assert any("recording/object" in str(c) for c in view.commands)
     # the viewer colours grasps by these results
     build_view(gp, results=out)
+    # a negative --max-penetration reports the penetration without judging it
+    lenient = str(tmp_path / "lenient.npz")
+    _cli("verify", gp, "--out", lenient, "--batch", 3, "--device", "cpu", *steps, "--max-penetration", -1)
+    ml, c = load_results(lenient)
+    assert ml["protocol"]["max_penetration"] is None
+    np.testing.assert_array_equal(c["penetration"], a["penetration"])
 
 
 def test_verify_bad_inputs_fail_cleanly(hands, bar, tmp_path):
