@@ -51,6 +51,17 @@ def surface_samples(vertices, faces, n: int, seed: int = 0, oversample: int = 8,
     return pts[keep], normals[fi[keep]], fi[keep]
 
 
+def object_mesh(asset, device=None, winding_number: bool = True) -> wp.Mesh:
+    """The ``wp.Mesh`` (BVH, object frame) of an asset's surface; with winding-number support for
+    robust inside tests unless ``winding_number`` is off."""
+    if asset.vertices is None or len(asset.vertices) == 0 or len(asset.faces) == 0:
+        raise CordexError(f"object '{asset.name}'", "has no mesh")
+    device = wp.get_device(device)
+    return wp.Mesh(points=wp.array(np.asarray(asset.vertices, np.float32), dtype=wp.vec3, device=device),
+                   indices=wp.array(np.asarray(asset.faces, np.int32).reshape(-1), dtype=wp.int32, device=device),
+                   support_winding_number=winding_number)
+
+
 @dataclass
 class ObjectBatch:
     """Several objects on one device, for kernels batched over (grasp, object)."""
@@ -78,11 +89,7 @@ class ObjectBatch:
         device = wp.get_device(device)
         meshes, samples, normals, radius = [], [], [], []
         for a in assets:
-            if a.vertices is None or len(a.faces) == 0:
-                raise CordexError(f"object '{a.name}'", "has no mesh")
-            meshes.append(wp.Mesh(points=wp.array(a.vertices.astype(np.float32), dtype=wp.vec3, device=device),
-                                  indices=wp.array(a.faces.astype(np.int32).reshape(-1), dtype=wp.int32, device=device),
-                                  support_winding_number=True))
+            meshes.append(object_mesh(a, device))
             p, n, _ = surface_samples(a.vertices, a.faces, num_samples, seed)
             samples.append(p)
             normals.append(n)

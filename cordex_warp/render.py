@@ -22,6 +22,7 @@ import numpy as np
 import warp as wp
 
 from .errors import CordexError
+from .geometry import object_mesh
 from .npz_io import atomic_savez
 from .kernels.raycast import _backproject, _depth_noise, _raycast, _sample_valid
 from .transforms import mat_to_quat, wxyz_to_xyzw
@@ -167,8 +168,7 @@ class Renderer:
         for a in self.assets:
             if a.vertices is None or len(a.vertices) == 0 or len(a.faces) == 0:
                 raise CordexError(f"object '{a.name}'", "empty mesh: nothing to render")
-            self.meshes.append(wp.Mesh(points=wp.array(a.vertices.astype(np.float32), dtype=wp.vec3, device=self.device),
-                                       indices=wp.array(a.faces.astype(np.int32).reshape(-1), dtype=wp.int32, device=self.device)))
+            self.meshes.append(object_mesh(a, self.device, winding_number=False))
             c = 0.5 * (a.vertices.min(0) + a.vertices.max(0))
             bounds.append([*c, float(np.linalg.norm(a.vertices - c, axis=1).max()) * 1.0001 + 1e-6])
             lab = np.zeros(len(a.faces), np.int32)

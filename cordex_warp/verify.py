@@ -51,6 +51,7 @@ import numpy as np
 import warp as wp
 
 from .errors import CordexError
+from .geometry import object_mesh, surface_samples
 from .npz_io import atomic_savez, load_npz_with_meta
 
 FORMAT, VERSION = "cordex-verify", 1
@@ -152,8 +153,6 @@ def _finger_links(hand) -> list[set]:
 
 def _region_samples(asset, n: int, seed: int):
     """Object-frame surface samples of the functional region, the avoidance region and the whole surface."""
-    from .geometry import surface_samples
-
     pos, sets = [], []
     for k, mask in ((SET_FUNCTIONAL, asset.region_mask("functional")), (SET_AVOID, asset.region_mask("avoid")),
                     (SET_SURFACE, None)):
@@ -242,9 +241,7 @@ class Verifier:
         self.has_set = [bool((s == k).any()) for k in range(3)]
         self._samples = {"pos": wp.array(p.astype(np.float32), dtype=wp.vec3, device=self.device),
                          "set": wp.array(s, dtype=wp.int32, device=self.device)}
-        self._mesh = wp.Mesh(points=wp.array(asset.vertices.astype(np.float32), dtype=wp.vec3, device=self.device),
-                             indices=wp.array(asset.faces.astype(np.int32).reshape(-1), dtype=wp.int32, device=self.device),
-                             support_winding_number=True)
+        self._mesh = object_mesh(asset, self.device)
         self._graph = None
 
     # ---------------------------------------------------------------- set-up
@@ -369,8 +366,8 @@ class Verifier:
         Qg = self._world_q(rp, rq, q_grasp)
         self.scratch.joint_q.assign(Qg.reshape(-1).astype(np.float32))
         newton.eval_fk(m, self.scratch.joint_q, self.scratch.joint_qd, self.scratch)
+        # both ways; the hand-in-object depth is >= 0
         pen = np.maximum(-self._proximity(self.scratch)[:, SET_SURFACE, -1], self._hand_in_object(self.scratch))
-        pen = np.maximum(pen, 0.0)
 
         # reset: opened hand, object at rest, drive targets, solver warm start
         Q0 = self._world_q(rp, rq, q_start)
