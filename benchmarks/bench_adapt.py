@@ -32,7 +32,7 @@ def bench_hand(hand_name, args, device):
     import torch
     import warp as wp
 
-    from cordex_warp.adapt import AdaptConfig, Adapter
+    from cordex_warp.adapt import AdaptConfig, Adapter, grasp_checks
     from cordex_warp.adapt_reference import TorchEnergy
     from cordex_warp.contacts import from_regions
     from cordex_warp.hands import load_hand
@@ -42,7 +42,8 @@ def bench_hand(hand_name, args, device):
     hand = load_hand(hand_name)
     asset = generate_object(args.category, 0, 0)
     cs = from_regions(asset)
-    cfg = AdaptConfig(num_samples=args.samples, iterations=args.iterations, seed=0)
+    cfg = AdaptConfig(num_samples=args.samples, iterations=args.iterations, seed=0,
+                      **({} if args.oversample is None else {"oversample": args.oversample}))
     ad = Adapter(hand, [asset], [cs], device, cfg)
     n = args.grasps
     obj, rp, rq, q, hs, osel = ad.initial_grasps(n)
@@ -138,10 +139,12 @@ def bench_hand(hand_name, args, device):
         "hand": hand_name, "dof": hand.dof, "grasps": n, "samples": args.samples, "torch_grasps_timed": nt,
         "warp_ms": warp_ms, "torch_ms": torch_ms, "speedup": torch_ms / warp_ms,
         "term_rel_err": term_err, "grad_rel_err": grad_err,
-        "iterations": args.iterations, "adapt_s": run_s, "grasps_per_s": n / run_s, "optimise_s": opt_s,
+        "iterations": args.iterations, "oversample": cfg.oversample, "adapt_s": run_s, "grasps_per_s": n / run_s, "optimise_s": opt_s,
         "optimised_grasps_per_s": n / opt_s, "ms_per_iteration": ad.timings["loop_s"] / args.iterations * 1e3,
         "init_s": ad.timings["init_s"], "loop_s": ad.timings["loop_s"], "close_s": ad.timings.get("close_s", 0.0), "timings": ad.timings,
         "kernel_profile_ms": profile,
+        # the bar: fingers with targets within 2 mm, < 1 mm interpenetration, joints in limits
+        "ok": float(grasp_checks(res).mean()),
         "median_contact_mm": float(np.nanmedian(cd)), "median_penetration_mm": float(np.median(res["penetration"]) * 1000),
         "energy_initial": float(np.median(res["energy_initial"])), "energy_final": float(np.median(res["energy"])),
     }
@@ -154,7 +157,8 @@ def main():
     ap.add_argument("--category", default="drill")
     ap.add_argument("--grasps", type=int, default=4096)
     ap.add_argument("--samples", type=int, default=2048)
-    ap.add_argument("--iterations", type=int, default=600)
+    ap.add_argument("--iterations", type=int, default=300)
+    ap.add_argument("--oversample", type=int, default=None, help="default: AdaptConfig's (grasps/s counts the grasps kept)")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--torch-grasps", type=int, default=4096, help="grasps the torch reference is timed on (time scaled)")
     ap.add_argument("--torch-repeats", type=int, default=3)
@@ -175,13 +179,15 @@ def main():
     print(f"\ndevice {info['device']} ({device}), {args.grasps} grasps, {args.samples} samples, commit {commit}")
     print(f"{'hand':8s} {'warp e+g ms':>12s} {'torch e+g ms':>13s} {'speedup':>8s} {'term err':>9s} {'grad err':>9s} "
           f"{'iters':>6s} {'init s':>7s} {'loop s':>7s} {'ms/it':>6s} {'close s':>7s} {'total s':>8s} {'grasps/s':>9s} "
-          f"{'contact mm':>10s} {'pen mm':>7s}")
+          f"{'contact mm':>10s} {'pen mm':>7s} {'ok':>5s}")
     for r in rows:
         print(f"{r['hand']:8s} {r['warp_ms']:12.3f} {r['torch_ms']:13.1f} {r['speedup']:7.1f}x {r['term_rel_err']:9.1e} "
               f"{r['grad_rel_err']:9.1e} {r['iterations']:6d} {r['init_s']:7.2f} {r['loop_s']:7.2f} {r['ms_per_iteration']:6.2f} "
               f"{r['close_s']:7.2f} {r['adapt_s']:8.2f} {r['grasps_per_s']:9.0f} {r['median_contact_mm']:10.2f} "
-              f"{r['median_penetration_mm']:7.2f}")
-    print("grasps/s: end to end (start search, iterations, closing, metrics) over total s")
+              f"{r['median_penetration_mm']:7.2f} {r['ok']:5.2f}")
+    print("grasps/s: grasps returned, end to end (start search, iterations, closing, metrics, selection) over total s; "
+          f"oversample {rows[0]['oversample']} (grasps optimised per grasp returned); ok: fraction of the returned grasps with "
+          "every finger with a target within 2 mm, < 1 mm interpenetration, joints in limits")
     for r in rows:
         if r["kernel_profile_ms"]:
             print(f"{r['hand']} energy+gradient kernels (ms): " + ", ".join(f"{k[:48]} {v:.2f}" for k, v in r["kernel_profile_ms"]))

@@ -39,7 +39,7 @@ DEFAULT_ALPHA = 2.0e-4  # m^2: a 90 degree normal mismatch costs as much as a 1.
 
 @dataclass
 class AdaptConfig:
-    iterations: int = 600
+    iterations: int = 300
     step_size: float = 0.01  # per RMS-normalised step: metres, radians, quaternion units
     step_decay: float = 0.95
     temperature: float = 18.0
@@ -58,7 +58,9 @@ class AdaptConfig:
     close_gap: float | None = 0.0005  # after optimising, close every finger until within this of the surface (None: off)
     close_step: float = 0.002  # radians: the smallest closing step (steps are conservative advancement, see _close_fingers)
     close_steps: int = 48  # at most this many closing steps
-    oversample: int = 1  # optimise this many times the grasps asked for and keep the lowest-energy ones per object
+    oversample: int = 2  # optimise this many times the grasps asked for; keep those passing grasp_checks, then lowest energy
+    select_contact: float = 0.002  # metres: with oversample, a finger with a target "touches" within this (grasp_checks)
+    select_penetration: float = 0.001  # metres: with oversample, interpenetration below this passes
     weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
     alpha: float = DEFAULT_ALPHA
 
@@ -222,16 +224,19 @@ class Adapter:
     def run(self, per_object: int, iterations: int | None = None, capture: bool | None = None) -> dict:
         """Optimise ``per_object`` grasps on every object; returns host arrays (see :func:`grasps.GraspSet`).
 
-        With ``oversample`` k > 1, k x ``per_object`` grasps are optimised in the same launch and the
-        ``per_object`` of lowest final energy are kept for each object (the energy ranks grasps that
-        touch without penetrating well; it costs k times the work)."""
+        With ``oversample`` k > 1, k x ``per_object`` grasps are optimised in the same launch and
+        ``per_object`` are kept for each object: first those that pass :func:`grasp_checks` (every
+        finger with a target touching, no interpenetration, joints in limits), then by final energy.
+        The energy alone is a poor judge of that: a grasp with a finger resting off its target can
+        have lower energy than one pressing on it. Costs k times the optimisation."""
         cfg = self.cfg
         if iterations is not None:
             cfg.iterations = int(iterations)
         k = max(1, int(cfg.oversample))
         if k > 1:
             res = self._optimise(per_object * k, capture)
-            keep = np.concatenate([o_idx[np.argsort(res["energy"][o_idx], kind="stable")[:per_object]]
+            failed = ~grasp_checks(res, cfg.select_contact, cfg.select_penetration)
+            keep = np.concatenate([o_idx[np.lexsort((res["energy"][o_idx], failed[o_idx]))[:per_object]]
                                    for o_idx in (np.nonzero(res["object_index"] == o)[0] for o in range(len(self.assets)))])
             return {key: v[keep] for key, v in res.items()}
         return self._optimise(per_object, capture)
@@ -363,6 +368,14 @@ class Adapter:
             "surface_distance": surface, "penetration": pen, "accepted_steps": accepted.astype(np.int32),
             "joint_violation": np.maximum(np.maximum(q - h.upper, h.lower - q), 0).max(1),
         }
+
+
+def grasp_checks(res: dict, contact: float = 0.002, penetration: float = 0.001) -> np.ndarray:
+    """(N,) bool per grasp of an :meth:`Adapter.run` result: every finger with a target has a contact
+    candidate within ``contact`` of the surface, the interpenetration (both ways) is below
+    ``penetration`` and the joints are within their limits."""
+    cd = np.where(np.isnan(res["contact_distance"]), 0.0, res["contact_distance"]).max(axis=1)
+    return (cd < contact) & (res["penetration"] < penetration) & (res["joint_violation"] <= 1e-6)
 
 
 def _repeat(fn, times: int, use_graph: bool, device):

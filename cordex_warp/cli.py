@@ -298,9 +298,10 @@ def contacts_from_regions(object_usd, out, k, seed, as_json):
 @click.option("--object", "objects", multiple=True, required=True, help="Object USD (repeatable; batched in one launch).")
 @click.option("--contacts", "contacts", multiple=True, required=True, help="Contacts file per object, same order.")
 @click.option("--num", default=16, show_default=True, help="Grasps per object.")
-@click.option("--iterations", default=600, show_default=True)
-@click.option("--oversample", default=1, show_default=True, type=click.IntRange(1, 64),
-              help="Optimise K x --num grasps per object and keep the --num of lowest energy.")
+@click.option("--iterations", default=300, show_default=True)
+@click.option("--oversample", default=2, show_default=True, type=click.IntRange(1, 64),
+              help="Optimise K x --num grasps per object and keep --num: those whose fingers with targets touch "
+                   "(< 2 mm) without interpenetrating (< 1 mm) first, then the lowest energy.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--samples", default=2048, show_default=True, help="Object surface samples for the penetration term.")
 @click.option("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu).")

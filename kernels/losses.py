@@ -144,6 +144,33 @@ def _joint_terms(
         wp.atomic_add(terms, n, T_JOINT, v)
 
 
+MASK_GEOMS = 31  # primitives with their own bit in a sample's hit mask; bit 31: "one of the others"
+
+
+@wp.kernel
+def _object_in_hand_hits(
+    # Model:
+    geom_link: wp.array(dtype=wp.int32),
+    geom_kind: wp.array(dtype=wp.int32),
+    geom_pose: wp.array(dtype=wp.transform),
+    geom_size: wp.array(dtype=wp.vec3),
+    num_geoms: int,
+    samples: wp.array2d(dtype=wp.vec3),
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    link_pose_detached: wp.array2d(dtype=wp.transform),
+    # Data out:
+    hits: wp.array2d(dtype=wp.int32),  # (grasp, sample): bit g set if sample is inside primitive g
+):
+    n, s = wp.tid()
+    x = samples[grasp_object[n], s]
+    bits = int(0)
+    for g in range(num_geoms):
+        if geom_point_depth(link_pose_detached[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x) > 0.0:
+            bits = bits | (1 << wp.min(g, MASK_GEOMS))
+    hits[n, s] = bits
+
+
 @wp.kernel
 def _object_in_hand_terms(
     # Model:
@@ -157,18 +184,25 @@ def _object_in_hand_terms(
     grasp_object: wp.array(dtype=wp.int32),
     link_pose: wp.array2d(dtype=wp.transform),
     link_pose_detached: wp.array2d(dtype=wp.transform),
+    hits: wp.array2d(dtype=wp.int32),
     # Data out:
     terms: wp.array2d(dtype=float),
 ):
+    # the inside test ran in _object_in_hand_hits (no adjoint); only the (few) penetrating pairs read
+    # the differentiable pose, so the backward pass is cheap for the many samples clear of the hand
     n, s = wp.tid()
-    x = samples[grasp_object[n], s]
-    for g in range(num_geoms):
-        # test on the detached copy (no adjoint), read the differentiable pose only for
-        # penetrating pairs: the backward pass then accumulates into link_pose.grad only where
-        # the term is non-zero, instead of once per (sample, primitive) from every thread
-        if geom_point_depth(link_pose_detached[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x) > 0.0:
-            depth = geom_point_depth(link_pose[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x)
-            wp.atomic_add(terms, n, T_PEN, depth)
+    bits = hits[n, s]
+    if bits != 0:
+        x = samples[grasp_object[n], s]
+        for g in range(num_geoms):
+            inside = False
+            if g < MASK_GEOMS:
+                inside = ((bits >> g) & 1) != 0
+            elif ((bits >> MASK_GEOMS) & 1) != 0:
+                inside = geom_point_depth(link_pose_detached[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x) > 0.0
+            if inside:
+                depth = geom_point_depth(link_pose[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x)
+                wp.atomic_add(terms, n, T_PEN, depth)
 
 
 @wp.kernel
@@ -333,6 +367,7 @@ class EnergyData:
     link_pose_detached: wp.array  # (N, L) copies without gradient, for cheap inside/outside tests
     point_pos_detached: wp.array  # (N, P)
     sphere_sign: wp.array  # (N, spheres): -1 inside, +1 outside, 0 clear (from the detached copy)
+    sample_hits: wp.array  # (N, samples): which primitives each object sample is inside (from the detached copy)
 
     @staticmethod
     def zeros(m: EnergyModel, n: int, requires_grad: bool = True) -> "EnergyData":
@@ -347,6 +382,7 @@ class EnergyData:
             link_pose_detached=wp.zeros((n, m.hand.num_links), dtype=wp.transform, device=dev),
             point_pos_detached=wp.zeros((n, m.hand.num_points), dtype=wp.vec3, device=dev),
             sphere_sign=wp.zeros((n, max(1, m.num_spheres)), dtype=float, device=dev),
+            sample_hits=wp.zeros((n, m.objects.num_samples), dtype=wp.int32, device=dev),
         )
 
 
@@ -393,9 +429,11 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
         wp.launch(_aux_terms, dim=(n, m.num_aux), inputs=[o.mesh_ids, m.aux_start, 1.0 / m.num_aux, d.grasp_object, d.fk.point_pos],
                   outputs=[d.terms], device=dev)
     wp.launch(_joint_terms, dim=(n, m.hand.dof), inputs=[m.lower, m.upper, d.fk.q], outputs=[d.terms], device=dev)
-    wp.launch(_object_in_hand_terms, dim=(n, o.num_samples),
-              inputs=[m.geom_link, m.geom_kind, m.geom_pose, m.geom_size, m.geom_link.shape[0], o.samples,
-                      d.grasp_object, d.fk.link_pose, d.link_pose_detached], outputs=[d.terms], device=dev)
+    geoms = (m.geom_link, m.geom_kind, m.geom_pose, m.geom_size, m.geom_link.shape[0], o.samples, d.grasp_object)
+    wp.launch(_object_in_hand_hits, dim=(n, o.num_samples), inputs=[*geoms, d.link_pose_detached], outputs=[d.sample_hits],
+              device=dev, record_tape=False)  # no adjoint: its inputs are detached
+    wp.launch(_object_in_hand_terms, dim=(n, o.num_samples), inputs=[*geoms, d.fk.link_pose, d.link_pose_detached, d.sample_hits],
+              outputs=[d.terms], device=dev)
     if m.num_spheres:
         wp.launch(_sphere_inside, dim=(n, m.num_spheres),
                   inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, d.point_pos_detached],

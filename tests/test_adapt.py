@@ -345,18 +345,24 @@ def test_most_grasps_touch_their_targets_without_penetrating(hands, name, what):
             assert r["contact_distance"][i, f] == pytest.approx(_finger_contact_oracle(h, r, i, f, mesh), abs=2e-5)
 
 
-def test_oversampling_keeps_the_lowest_energy_grasps_of_each_object(hands):
+def test_oversampling_keeps_the_grasps_that_touch_without_penetrating_then_the_lowest_energy(hands):
     h = hands["inspire"]
     objs = [box_asset(), cylinder_asset()]
     sets = [pinch_contacts(), from_regions(objs[1])]
     cfg = lambda k: AdaptConfig(num_samples=128, iterations=8, seed=4, oversample=k)  # noqa: E731
-    kept = Adapter(h, objs, sets, "cpu", cfg(2)).run(3)
     full = Adapter(h, objs, sets, "cpu", cfg(1)).run(6)  # the same optimisation, all of it
+    cd = np.nanmax(full["contact_distance"], axis=1)
+    good = (cd < 0.002) & (full["penetration"] < 0.001) & (full["joint_violation"] <= 1e-6)
+    lowest = [set(np.nonzero(full["object_index"] == o)[0][np.argsort(full["energy"][full["object_index"] == o])[:3]]) for o in range(2)]
+    assert not all(good[list(lo)].all() for lo in lowest)  # energy alone would keep failing grasps here
+    kept = Adapter(h, objs, sets, "cpu", cfg(2)).run(3)
     np.testing.assert_array_equal(kept["object_index"], [0, 0, 0, 1, 1, 1])
-    for o in range(2):
-        e = np.sort(full["energy"][full["object_index"] == o])[:3]
-        np.testing.assert_array_equal(np.sort(kept["energy"][kept["object_index"] == o]), e)
     assert all(len(v) == 6 for v in kept.values())
+    for o in range(2):
+        i = np.nonzero(full["object_index"] == o)[0]
+        # good grasps first (lowest energy among them), then the lowest-energy of the rest
+        order = sorted(i, key=lambda j: (not good[j], full["energy"][j]))[:3]
+        np.testing.assert_array_equal(np.sort(kept["energy"][kept["object_index"] == o]), np.sort(full["energy"][order]))
 
 
 @wp.kernel
