@@ -26,6 +26,10 @@ import numpy as np
 from bench_common import git_commit
 
 
+def _oversample(args) -> dict:
+    return {} if args.oversample is None else {"oversample": args.oversample}
+
+
 def evaluate(hand_name: str, category: str, args, folder: str) -> dict:
     from cordex_warp.adapt import AdaptConfig, Adapter
     from cordex_warp.contacts import from_regions
@@ -45,7 +49,7 @@ def evaluate(hand_name: str, category: str, args, folder: str) -> dict:
         write_object_usd(a, obj_usd)
     n = args.grasps
     r = Adapter(h, [a], [from_regions(a)], args.device, AdaptConfig(iterations=args.iterations, seed=args.seed,
-                                                                     oversample=args.oversample)).run(n)
+                                                                     **_oversample(args))).run(n)
     cd = np.nanmax(r["contact_distance"], axis=1)
     ok = (cd < 0.002) & (r["penetration"] < 0.001) & (r["joint_violation"] <= 1e-6)
     v = Verifier(h, hand_usd, obj_usd, a, 3 * n, VerifyConfig(**({"substeps": args.substeps} if args.substeps else {})), args.device)
@@ -88,7 +92,7 @@ def main():
     ap.add_argument("--categories", default=",".join(sorted(CATEGORIES)))
     ap.add_argument("--grasps", type=int, default=24)
     ap.add_argument("--iterations", type=int, default=300)
-    ap.add_argument("--oversample", type=int, default=1)
+    ap.add_argument("--oversample", type=int, default=None, help="default: AdaptConfig's")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--substeps", type=int, default=0, help="substeps of the batched verification (0: the protocol's 2)")
     ap.add_argument("--reference-substeps", type=int, default=0, help="also run MuJoCo C with this many substeps (0: off)")
@@ -103,7 +107,7 @@ def main():
                 rows.append(evaluate(hn, cat, args, folder))
                 print(json.dumps(rows[-1]), flush=True)
     cols = ["ok", "stable", "success", "opened_success", "away_success", "success_pen2", "opened_success_pen2"] + (["reference_stable", "both_stable", "agree"] if args.reference_substeps else [])
-    print(f"\ncommit {git_commit()}, {args.grasps} grasps per category, {args.iterations} iterations, oversample {args.oversample}")
+    print(f"\ncommit {git_commit()}, {args.grasps} grasps per category, {args.iterations} iterations, oversample {args.oversample or 'default'}")
     print(f"{'hand':8s} {'category':13s} " + " ".join(f"{c:>14s}" for c in cols))
     for r in rows:
         print(f"{r['hand']:8s} {r['category']:13s} " + " ".join(f"{r[c]:14.2f}" if isinstance(r[c], float) else f"{r[c]:14d}" for c in cols))
