@@ -219,10 +219,21 @@ def _sphere_inside(
 ):
     n, i = wp.tid()
     p = sphere_start + i
-    sd = signed_distance(mesh_ids[grasp_object[n]], point_pos_detached[n, p])
+    mesh = mesh_ids[grasp_object[n]]
+    x = point_pos_detached[n, p]
+    r = point_radius[p]
     s = float(0.0)
-    if point_radius[p] - sd > 0.0:
-        s = wp.where(sd < 0.0, -1.0, 1.0)
+    # first the cheap closest-point query with the pseudo-normal sign (exact on watertight, non
+    # self-intersecting meshes): most spheres are outside and clear of the object and stop here;
+    # the rest take the winding-number sign, robust on any mesh
+    q = wp.mesh_query_point_sign_normal(mesh, x, MAX_QUERY, 1.0e-3)
+    clear = False
+    if q.result:
+        clear = q.sign * wp.length(x - wp.mesh_eval_position(mesh, q.face, q.u, q.v)) >= r
+    if not clear:
+        sd = signed_distance(mesh, x)
+        if r - sd > 0.0:
+            s = wp.where(sd < 0.0, -1.0, 1.0)
     sphere_sign[n, i] = s
 
 
