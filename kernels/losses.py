@@ -11,7 +11,11 @@ All terms are per grasp, written into ``terms[n, t]`` (see ``TERMS``) and differ
 * ``aux``    mean distance of the auxiliary (palm) points to the nearest surface point;
 * ``joint``  L1 violation of the joint limits;
 * ``pen``    object surface samples inside the hand's capsules/boxes (sum of depths) plus hand
-  keypoint spheres inside the object (sum of ``r - signed distance`` where positive);
+  keypoint spheres inside the object (sum of ``r - signed distance`` where positive; the built-in
+  hands' spheres include radius-0 points on the palm's face). Inside/outside is decided on
+  detached copies without adjoint (the samples' hit masks; for the spheres a pseudo-normal
+  closest-point query, then the winding number only for those not clearly outside), so the
+  backward pass touches only penetrating pairs;
 * ``spen``   sum over sphere pairs of ``max(0, r_i + r_j - |p_i - p_j|)``.
 
 The total is ``sum_t weight_t * terms[n, t]``. The plain reference is

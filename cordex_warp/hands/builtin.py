@@ -34,7 +34,12 @@ class HandBuilder:
         self.tips: dict[str, PointSet] = {}
         self.contacts: list[PointSet] = []
         self.aux: list[PointSet] = []
-        self.spheres: list[PointSet] = []
+        # points (radius 0) on the palmar face of the palm box, about 15 mm apart, edges included:
+        # the palm's few keypoint spheres (added per hand) leave most of that face uncovered, and
+        # a palm pressed a few millimetres into an object between them went unpenalised and unmeasured
+        c, hx, hz = np.asarray(palm_center, np.float64), palm_half[0], palm_half[2]
+        self.spheres: list[PointSet] = [face_grid(0, (c[0], c[1] - palm_half[1], c[2]), (hx, 0, 0), (0, 0, hz), (0, -1, 0),
+                                                  int(np.ceil(2 * hx / 0.015)) + 1, int(np.ceil(2 * hz / 0.015)) + 1)]
         self.open: dict[str, float] = {}
         self.close: dict[str, float] = {}
 
