@@ -34,7 +34,7 @@ from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_betw
 # with the designated fingers on their targets, and 16-20 % instead of 5-10 % of the grasps pass
 # verification (benchmarks/NOTES_adapt.md). The prior stays the strongest term near its target.
 # aux 1500 / pen 6000 keep the palm out of a pinched 5 cm box (2 -> 12 of 16 Inspire grasps touch
-# without interpenetrating) but fewer grasps hold (Inspire 58 -> 50 of 216, Shadow 57 -> 36 of 192).
+# without interpenetrating) but fewer grasps hold (Inspire 62 -> 50 of 216, Shadow 60 -> 36 of 192).
 DEFAULT_WEIGHTS = {"prior": 1.0e5, "stab": 1000.0, "aux": 3000.0, "joint": 10.0, "pen": 3000.0, "spen": 10.0}
 DEFAULT_ALPHA = 2.0e-4  # m^2: a 90 degree normal mismatch costs as much as a 1.4 cm offset
 

@@ -274,7 +274,8 @@ def test_closing_never_leaves_a_grasp_deeper_in_the_object(hands):
     (the Inspire thumb's back against a spray bottle), opening drove it 2 cm in; the closing must
     not make any grasp's interpenetration worse than the optimiser left it."""
     a = generate_object("spray_bottle", 0, 0)
-    cfg = lambda gap: AdaptConfig(num_samples=1024, iterations=300, seed=0, close_gap=gap)  # noqa: E731
+    # oversample 1: the selection after the closing would keep different grasps of the two runs
+    cfg = lambda gap: AdaptConfig(num_samples=1024, iterations=300, seed=0, close_gap=gap, oversample=1)  # noqa: E731
     before = Adapter(hands["inspire"], [a], [from_regions(a)], "cpu", cfg(None)).run(8)
     after = Adapter(hands["inspire"], [a], [from_regions(a)], "cpu", cfg(AdaptConfig.close_gap)).run(8)
     np.testing.assert_array_equal(before["root_pos"], after["root_pos"])  # the same optimisation
@@ -324,14 +325,19 @@ INSPIRE_BOX_PINCH = pytest.mark.xfail(strict=True, reason="open (issue 3): on th
 
 @pytest.mark.parametrize("what,name", [pytest.param("box", "inspire", marks=INSPIRE_BOX_PINCH),
                                        pytest.param("box", "shadow", marks=SHADOW_BOX_PINCH),
-                                       ("cylinder", "inspire"), ("cylinder", "shadow"), ("syringe", "inspire"), ("syringe", "shadow")])
+                                       ("box_regions", "inspire"), ("box_regions", "shadow"),
+                                       ("cylinder", "inspire"), ("cylinder", "shadow"), ("syringe", "inspire"), ("syringe", "shadow"),
+                                       ("drill", "inspire"), ("drill", "shadow"), ("spray_bottle", "inspire"), ("spray_bottle", "shadow")])
 def test_most_grasps_touch_their_targets_without_penetrating(hands, name, what):
     """The issue's bar on simple objects and a generated object with contacts from its labelled
     regions: most grasps end with every designated finger within 2 mm of the surface, less than
     1 mm of interpenetration and the joints within their limits."""
     h = hands[name]
-    if what == "box":
+    if what == "box":  # a two-finger pinch at the centres of opposite faces
         asset, cs = box_asset(), pinch_contacts()
+    elif what == "box_regions":  # candidates from the box's labelled sides, as for the cylinder
+        asset = box_asset()
+        cs = from_regions(asset)
     elif what == "cylinder":
         asset = cylinder_asset()
         cs = from_regions(asset)
