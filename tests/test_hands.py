@@ -201,7 +201,16 @@ def test_annotations_lie_on_the_collision_capsules(hands, name):
         assert np.dot(c.normal[i], g.pose.R.T @ (c.pos[i] - g.pose.p) - axis_pt) > 0  # outward
     for fi in range(len(h.fingers)):
         assert set(c.segment[c.finger == fi]) == {0, 1}  # middle and distal links both carry candidates
-    assert len(h.aux) > 0 and len(h.spheres) > 0 and np.all(h.spheres.radius > 0)
+    assert len(h.aux) > 0 and len(h.spheres) > 0 and np.all(h.spheres.radius >= 0)
+    # the radius-0 keypoints lie on the palm box's palmar face and cover it, edges included
+    palm = next(g for g in h.geoms if g.link == 0 and g.kind == "box")
+    flat = h.spheres.radius == 0
+    local = np.array([palm.pose.inverse().apply(p) for p in h.spheres.pos[flat]])
+    assert flat.sum() >= 25 and np.all(h.spheres.link[flat] == 0)
+    np.testing.assert_allclose(local[:, 1], -palm.size[1], atol=1e-9)
+    for axis in (0, 2):
+        assert local[:, axis].min() == pytest.approx(-palm.size[axis]) and local[:, axis].max() == pytest.approx(palm.size[axis])
+        assert np.diff(np.unique(local[:, axis].round(9))).max() <= 0.0151
     assert len(h.self_collision_pairs) > 0
 
 
