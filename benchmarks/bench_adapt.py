@@ -6,8 +6,11 @@
 For each hand: energy + gradient of 4096 grasps on a generated drill sampled with 2048 surface
 points, Warp (one CUDA graph: FK, six terms, backward) against the plain torch reference
 (:mod:`cordex_warp.adapt_reference`, float32, chunked over grasps) on the same device; their
-values are compared on a subset in float64; then end-to-end adaptation throughput (optimised
-grasps per second at a realistic iteration count). Prints a table and writes JSON (--out).
+values are compared on a subset in float64; then end-to-end adaptation throughput at a realistic
+iteration count: grasps returned per second with the default AdaptConfig (oversample 2: twice as
+many optimised, those touching without interpenetrating kept first; ``--oversample 1`` to time
+the optimisation alone) and the fraction of them that pass the issue's bar ("ok").
+Prints a table and writes JSON (--out).
 """
 
 from __future__ import annotations

@@ -148,7 +148,7 @@ def _joint_terms(
         wp.atomic_add(terms, n, T_JOINT, v)
 
 
-MASK_GEOMS = 31  # primitives with their own bit in a sample's hit mask; bit 31: "one of the others"
+MASK_GEOMS = 30  # primitives 0-29 have their own bit in a sample's hit mask; bit 30: "one of the others"
 
 
 @wp.kernel
