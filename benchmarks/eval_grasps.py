@@ -31,7 +31,7 @@ def _oversample(args) -> dict:
 
 
 def evaluate(hand_name: str, category: str, args, folder: str) -> dict:
-    from cordex_warp.adapt import AdaptConfig, Adapter
+    from cordex_warp.adapt import AdaptConfig, Adapter, grasp_checks
     from cordex_warp.contacts import from_regions
     from cordex_warp.hands import export_hand, load_hand
     from cordex_warp.objects import generate_object
@@ -51,7 +51,7 @@ def evaluate(hand_name: str, category: str, args, folder: str) -> dict:
     r = Adapter(h, [a], [from_regions(a)], args.device, AdaptConfig(iterations=args.iterations, seed=args.seed,
                                                                      **_oversample(args))).run(n)
     cd = np.nanmax(r["contact_distance"], axis=1)
-    ok = (cd < 0.002) & (r["penetration"] < 0.001) & (r["joint_violation"] <= 1e-6)
+    ok = grasp_checks(r)  # every designated finger within 2 mm, < 1 mm interpenetration, joints in limits
     v = Verifier(h, hand_usd, obj_usd, a, 3 * n, VerifyConfig(**({"substeps": args.substeps} if args.substeps else {})), args.device)
     q_open = np.repeat(h.open_pose[None], n, 0)
     # moved away: the palm 5 cm further from the object's centre than in the grasp
