@@ -13,7 +13,7 @@ All terms are per grasp, written into ``terms[n, t]`` (see ``TERMS``) and differ
 * ``pen``    object surface samples inside the hand's capsules/boxes (sum of depths) plus hand
   keypoint spheres inside the object (sum of ``r - signed distance`` where positive; the built-in
   hands' spheres include radius-0 points on the palm's face). Inside/outside is decided on
-  detached copies without adjoint (a hit flag per sample; for the spheres a pseudo-normal
+  detached copies without adjoint (the samples' hit masks; for the spheres a pseudo-normal
   closest-point query, then the winding number only for those not clearly outside), so the
   backward pass touches only penetrating pairs;
 * ``spen``   sum over sphere pairs of ``max(0, r_i + r_j - |p_i - p_j|)``.
@@ -148,6 +148,9 @@ def _joint_terms(
         wp.atomic_add(terms, n, T_JOINT, v)
 
 
+MASK_GEOMS = 30  # primitives 0-29 have their own bit in a sample's hit mask; bit 30: "one of the others"
+
+
 @wp.kernel
 def _object_in_hand_hits(
     # Model:
@@ -161,15 +164,15 @@ def _object_in_hand_hits(
     grasp_object: wp.array(dtype=wp.int32),
     link_pose_detached: wp.array2d(dtype=wp.transform),
     # Data out:
-    hits: wp.array2d(dtype=wp.uint8),  # (grasp, sample): 1 if the sample is inside any primitive
+    hits: wp.array2d(dtype=wp.int32),  # (grasp, sample): bit g set if sample is inside primitive g
 ):
     n, s = wp.tid()
     x = samples[grasp_object[n], s]
-    hit = wp.uint8(0)
+    bits = int(0)
     for g in range(num_geoms):
         if geom_point_depth(link_pose_detached[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x) > 0.0:
-            hit = wp.uint8(1)
-    hits[n, s] = hit
+            bits = bits | (1 << wp.min(g, MASK_GEOMS))
+    hits[n, s] = bits
 
 
 @wp.kernel
@@ -185,19 +188,23 @@ def _object_in_hand_terms(
     grasp_object: wp.array(dtype=wp.int32),
     link_pose: wp.array2d(dtype=wp.transform),
     link_pose_detached: wp.array2d(dtype=wp.transform),
-    hits: wp.array2d(dtype=wp.uint8),
+    hits: wp.array2d(dtype=wp.int32),
     # Data out:
     terms: wp.array2d(dtype=float),
 ):
-    # which samples are inside the hand came from _object_in_hand_hits (no adjoint): the many
-    # samples clear of the hand stop here, so the backward pass works only on the (few) hit ones;
-    # for those, test each primitive on the detached pose and read the differentiable pose only
-    # for the penetrating pairs
+    # the inside test ran in _object_in_hand_hits (no adjoint); only the (few) penetrating pairs read
+    # the differentiable pose, so the backward pass is cheap for the many samples clear of the hand
     n, s = wp.tid()
-    if hits[n, s] != wp.uint8(0):
+    bits = hits[n, s]
+    if bits != 0:
         x = samples[grasp_object[n], s]
         for g in range(num_geoms):
-            if geom_point_depth(link_pose_detached[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x) > 0.0:
+            inside = False
+            if g < MASK_GEOMS:
+                inside = ((bits >> g) & 1) != 0
+            elif ((bits >> MASK_GEOMS) & 1) != 0:
+                inside = geom_point_depth(link_pose_detached[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x) > 0.0
+            if inside:
                 depth = geom_point_depth(link_pose[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x)
                 wp.atomic_add(terms, n, T_PEN, depth)
 
@@ -375,7 +382,7 @@ class EnergyData:
     link_pose_detached: wp.array  # (N, L) copies without gradient, for cheap inside/outside tests
     point_pos_detached: wp.array  # (N, P)
     sphere_sign: wp.array  # (N, spheres): -1 inside, +1 outside, 0 clear (from the detached copy)
-    sample_hits: wp.array  # (N, samples): 1 where the object sample is inside the hand (from the detached copy)
+    sample_hits: wp.array  # (N, samples): which primitives each object sample is inside (from the detached copy)
 
     @staticmethod
     def zeros(m: EnergyModel, n: int, requires_grad: bool = True) -> "EnergyData":
@@ -390,7 +397,7 @@ class EnergyData:
             link_pose_detached=wp.zeros((n, m.hand.num_links), dtype=wp.transform, device=dev),
             point_pos_detached=wp.zeros((n, m.hand.num_points), dtype=wp.vec3, device=dev),
             sphere_sign=wp.zeros((n, max(1, m.num_spheres)), dtype=float, device=dev),
-            sample_hits=wp.zeros((n, m.objects.num_samples), dtype=wp.uint8, device=dev),
+            sample_hits=wp.zeros((n, m.objects.num_samples), dtype=wp.int32, device=dev),
         )
 
 
