@@ -23,7 +23,7 @@ import numpy as np
 from ..errors import CordexError
 from ..hands.model import SEGMENTS, Geom, HandModel, Joint, Link, PointSet
 from ..transforms import Pose, rotation_between
-from .usd_io import SCHEMA_VERSION, _pxr, prim_name as _prim_name, default_prim, get_array, get_attr, new_stage, open_stage, save_stage, set_attr
+from .usd_io import SCHEMA_VERSION, _pxr, author_inertia, prim_name as _prim_name, default_prim, get_array, get_attr, new_stage, open_stage, save_stage, set_attr
 
 _KINDS = {"fingertip": "fingertips", "contact": "contacts", "aux": "aux", "sphere": "spheres"}
 DRIVE_KP = 5.0  # N m / rad, default joint drive (verification overrides it)
@@ -57,7 +57,8 @@ def write_hand_usd(hand: HandModel, path: str, color=(0.75, 0.75, 0.78)):
         mass = UsdPhysics.MassAPI.Apply(prim)
         mass.CreateMassAttr(float(l.mass))
         mass.CreateCenterOfMassAttr(Gf.Vec3f(0.0, 0.0, 0.0))
-        mass.CreateDiagonalInertiaAttr(Gf.Vec3f(*np.maximum(hand.link_inertia(i), 1e-12).tolist()))
+        # link_inertia is a diagonal about the link origin (the centre of mass above): identity axes
+        author_inertia(mass, hand.link_inertia(i))
         set_attr(prim, "cordex:linkName", "String", l.name)
         link_prims.append(prim_path)
     for k, g in enumerate(hand.geoms):

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import CordexError
 from ..objects.asset import ObjectAsset
-from .usd_io import SCHEMA_VERSION, _pxr, prim_name as _prim_name, default_prim, get_attr, new_stage, open_stage, save_stage, set_attr
+from .usd_io import SCHEMA_VERSION, _pxr, author_inertia, prim_name as _prim_name, default_prim, get_attr, new_stage, open_stage, save_stage, set_attr
 
 REGION_FAMILY = "cordex:region"
 
@@ -47,14 +47,7 @@ def write_object_usd(asset: ObjectAsset, path: str):
     mass = UsdPhysics.MassAPI.Apply(root)
     mass.CreateMassAttr(float(asset.mass))
     mass.CreateCenterOfMassAttr(Gf.Vec3f(*asset.center_of_mass.tolist()))
-    evals, evecs = np.linalg.eigh(asset.inertia)
-    if np.linalg.det(evecs) < 0:
-        evecs[:, 0] *= -1
-    from ..transforms import mat_to_quat
-
-    qa = mat_to_quat(evecs)
-    mass.CreateDiagonalInertiaAttr(Gf.Vec3f(*np.maximum(evals, 1e-12).tolist()))
-    mass.CreatePrincipalAxesAttr(Gf.Quatf(*qa.tolist()))
+    author_inertia(mass, asset.inertia)  # full tensor: eigenvalues + eigenvector frame
     vis = _define_mesh(stage, root_path.AppendChild("visual"), Gf, Vt, UsdGeom, asset.vertices, asset.faces)
     color = vis.CreateDisplayColorPrimvar(UsdGeom.Tokens.uniform)
     color.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(asset.face_colors, np.float32)))

@@ -110,6 +110,40 @@ def default_prim(stage, path: str, kind: str):
     return prim
 
 
+def principal_inertia(inertia) -> tuple[np.ndarray, np.ndarray]:
+    """``(diagonalInertia, principalAxes)`` for ``physics:diagonalInertia`` / ``physics:principalAxes``.
+
+    ``inertia`` is either the diagonal of a tensor already expressed in the body frame (shape (3,)):
+    its axes are the identity quaternion; or a full symmetric 3x3 tensor: its eigen-decomposition,
+    with the eigenvector frame made right-handed and written as a unit (w, x, y, z) quaternion,
+    w >= 0. USD's validators (usdPhysicsValidators:RigidBodyChecker) require both attributes
+    together, a unit quaternion and a positive diagonal: entries are clamped to 1e-12.
+    """
+    inertia = np.asarray(inertia, dtype=np.float64)
+    if inertia.shape == (3,):
+        diag, quat = inertia, np.array([1.0, 0.0, 0.0, 0.0])
+    elif inertia.shape == (3, 3):
+        from ..transforms import mat_to_quat
+
+        diag, axes = np.linalg.eigh(inertia)
+        if np.linalg.det(axes) < 0:
+            axes[:, 0] *= -1
+        quat = mat_to_quat(axes)
+    else:
+        raise CordexError("inertia", f"expected a (3,) diagonal or a (3, 3) tensor, got shape {inertia.shape}")
+    if not (np.all(np.isfinite(diag)) and np.all(np.isfinite(quat))):
+        raise CordexError("inertia", "NaN or infinite values")
+    return np.maximum(diag, 1e-12), quat
+
+
+def author_inertia(mass_api, inertia):
+    """Author ``physics:diagonalInertia`` and ``physics:principalAxes`` (always both) on a MassAPI."""
+    Gf = _pxr()[0]
+    diag, quat = principal_inertia(inertia)
+    mass_api.CreateDiagonalInertiaAttr(Gf.Vec3f(*diag.tolist()))
+    mass_api.CreatePrincipalAxesAttr(Gf.Quatf(*quat.tolist()))
+
+
 def set_attr(prim, name: str, type_name: str, value):
     """Create (custom) and set an attribute; ``type_name`` is an Sdf.ValueTypeNames member name."""
     _, Sdf, _, _, _, Vt = _pxr()
