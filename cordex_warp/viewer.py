@@ -9,12 +9,23 @@ playback of a recording (object and link poses over time) as a meshcat animation
 ``show_live`` sends them to a meshcat server bound to 127.0.0.1 (unless another host is asked
 for) and returns its URL; ``write_html`` writes a self-contained static page (meshcat's viewer
 script inlined, commands embedded, no server and no network).
+
+Groups (:meth:`SceneView.begin_group`) put several objects, each with its grasps, into one view
+under ``/groups/<k>``; each group remembers its label, its grasps (node paths and labels) and its
+framing (bounding sphere of its objects' vertices). A page of groups (or of more than one grasp)
+gets a small control panel: it shows one group and one grasp at a time (the rest hidden with
+meshcat ``set_property visible`` commands, the page opening in that state), "show all grasps" as
+a toggle, and the camera framing the shown object (``FRAME_DISTANCE`` radii along ``VIEW_DIR``,
+looking at its centre).
 """
 
 from __future__ import annotations
 
 import base64
+import html as _html
+import json
 import os
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -23,6 +34,9 @@ from .transforms import quat_to_mat
 
 FUNCTIONAL_RGB, AVOID_RGB = (0.15, 0.8, 0.25), (0.9, 0.15, 0.15)
 OK_RGB, FAIL_RGB, HAND_RGB = (0.3, 0.75, 0.35), (0.85, 0.3, 0.3), (0.72, 0.72, 0.76)
+VIEW_DIR = (1.0, -1.0, 0.7)  # world (z up) direction from a framed object's centre to the camera
+FRAME_DISTANCE = 2.5  # camera distance from a framed object's centre, in bounding-sphere radii
+CAMERA_PATH = "/Cameras/default/rotated/<object>"
 
 
 def _hex(rgb) -> int:
@@ -39,11 +53,70 @@ def _matrix(R=None, p=None) -> np.ndarray:
     return m
 
 
+def _to_three(p) -> list[float]:
+    """World (z up) point -> the y-up frame meshcat's camera and orbit target live in."""
+    x, y, z = (float(c) for c in p)
+    return [x, z, -y]
+
+
+def camera_commands(center, radius: float, distance: float = FRAME_DISTANCE, direction=VIEW_DIR) -> list[dict]:
+    """Meshcat commands that frame a sphere: the camera ``distance * radius`` from ``center`` along
+    ``direction`` (world, z up), looking at ``center`` (a ``set_target`` command; pages of groups
+    carry a handler for it)."""
+    c = np.asarray(center, np.float64)
+    d = np.asarray(direction, np.float64)
+    eye = c + float(distance) * float(radius) * d / np.linalg.norm(d)
+    return [{"type": "set_property", "path": CAMERA_PATH, "property": "position", "value": _to_three(eye)},
+            {"type": "set_target", "value": _to_three(c)}]
+
+
+def _visible(path: str, value: bool) -> dict:
+    return {"type": "set_property", "path": path, "property": "visible", "value": bool(value)}
+
+
+@dataclass
+class ViewGroup:
+    """Objects and their grasps shown together: its scene node ``path`` (``/groups/<k>``, or ``""``
+    for the view's root), its grasps (node paths, labels) and its framing (bounding sphere)."""
+
+    label: str
+    path: str
+    grasp_paths: list = field(default_factory=list)
+    grasp_labels: list = field(default_factory=list)
+    center: np.ndarray | None = None
+    radius: float | None = None
+    fixed_center: bool = False
+    fixed_radius: bool = False
+    _points: list = field(default_factory=list, repr=False)
+
+    @property
+    def num_grasps(self) -> int:
+        return len(self.grasp_paths)
+
+    def add_points(self, points):
+        """Widen the framing to cover ``points`` (centre and radius not given to begin_group)."""
+        self._points.append(np.asarray(points, np.float64).reshape(-1, 3))
+        v = np.concatenate(self._points)
+        if not self.fixed_center:
+            self.center = 0.5 * (v.min(0) + v.max(0))
+        if not self.fixed_radius:
+            self.radius = float(np.linalg.norm(v - self.center, axis=1).max())
+
+    def camera(self) -> list[dict]:
+        """The commands framing this group (none while it has no framing)."""
+        if self.center is None or not self.radius or self.radius <= 0:
+            return []
+        return camera_commands(self.center, self.radius)
+
+
 class SceneView:
     """A list of meshcat commands (lowered dicts), built without a server."""
 
     def __init__(self, camera=(0.35, 0.25, 0.35)):
         self.commands: list[dict] = []
+        self.groups: list[ViewGroup] = []  # one per begin_group, in order
+        self._root = ViewGroup("scene", "")  # what lands outside any group
+        self._current = self._root
         if camera is not None:  # meshcat's default camera sits far away; bring it to tool scale
             self.commands.append({"type": "set_property", "path": "/Cameras/default/rotated/<object>",
                                   "property": "position", "value": [float(c) for c in camera]})
@@ -53,10 +126,32 @@ class SceneView:
         import meshcat.geometry as g
         from meshcat.path import Path
 
-        p = Path(tuple(x for x in path.split("/") if x))
+        p = Path(tuple(x for x in self._full(path).split("/") if x))
         self.commands.append(mc.SetObject(geometry, material if material is not None else g.MeshLambertMaterial(), p).lower())
         if matrix is not None:
             self.commands.append(mc.SetTransform(matrix, p).lower())
+
+    def begin_group(self, label: str, radius: float | None = None, center=None) -> int:
+        """Start group ``k`` (returned): later add_* commands land under ``/groups/<k>/``, until
+        end_group or the next begin_group. Its framing is the bounding sphere of the vertices of the
+        objects added to it, unless ``center`` and/or ``radius`` are given here."""
+        k = len(self.groups)
+        g = ViewGroup(str(label), f"/groups/{k}", fixed_center=center is not None, fixed_radius=radius is not None)
+        if center is not None:
+            g.center = np.asarray(center, np.float64).reshape(3)
+        if radius is not None:
+            g.radius = float(radius)
+        self.groups.append(g)
+        self._current = g
+        return k
+
+    def end_group(self):
+        """Later add_* commands land at the view's root again."""
+        self._current = self._root
+
+    def _full(self, path: str) -> str:
+        path = path.strip("/")
+        return f"{self._current.path.strip('/')}/{path}" if self._current.path else path
 
     def add_object(self, asset, path: str = "object", show_regions: bool = True):
         import meshcat.geometry as g
@@ -71,6 +166,7 @@ class SceneView:
         f = np.arange(len(v)).reshape(-1, 3)
         geom = g.TriangularMeshGeometry(v, f, color=c)
         self._set(path, geom, g.MeshLambertMaterial(vertexColors=True))
+        self._current.add_points(asset.vertices)
 
     def add_hand(self, hand, root_pos, root_quat, q, path: str, color=HAND_RGB):
         """The hand's collision primitives at one grasp (root_quat is (w, x, y, z))."""
@@ -94,11 +190,18 @@ class SceneView:
             else:
                 self._set(base, g.Sphere(geo.size[0]), mat, _matrix(None, pw))
 
-    def add_grasps(self, hand, root_pos, root_quat, q, ok=None, path: str = "grasps"):
+    def add_grasps(self, hand, root_pos, root_quat, q, ok=None, path: str = "grasps", labels=None):
+        """One node per grasp (``<path>/NNNN``), recorded in the current group with its label
+        (``labels[i]``, else "grasp i", ": verified" / ": failed" when ``ok`` is given)."""
         n = len(q)
+        if labels is not None and len(labels) != n:
+            raise CordexError("labels", f"{len(labels)} labels for {n} grasps")
         for i in range(n):
             color = HAND_RGB if ok is None else (OK_RGB if ok[i] else FAIL_RGB)
             self.add_hand(hand, root_pos[i], root_quat[i], q[i], f"{path}/{i:04d}", color)
+            self._current.grasp_paths.append("/" + self._full(f"{path}/{i:04d}"))
+            self._current.grasp_labels.append(str(labels[i]) if labels is not None else
+                                              f"grasp {i}" + ("" if ok is None else (": verified" if ok[i] else ": failed")))
 
     def add_points(self, points, path: str, color=(0.1, 0.3, 0.9), sizes=None):
         """Points as small spheres (radius from ``sizes`` in metres, default 3 mm)."""
@@ -146,7 +249,7 @@ class SceneView:
         root = _Root()
         for t in range(T):
             with anim.at_frame(root, t) as frame:
-                rec = frame["recording"]
+                rec = frame[self._full("recording")]
                 for i, l in enumerate(hand.links):
                     rec[l.name].set_transform(_matrix(quat_to_mat(lp[t, i, 3:]), lp[t, i, :3]))
                 if obj_pose is not None and asset is not None:
@@ -155,22 +258,63 @@ class SceneView:
         self.commands.append(mc.SetAnimation(anim, play=True, repetitions=1).lower())
 
     # ------------------------------------------------------------------ output
-    def write_html(self, path: str) -> str:
-        """A self-contained page: meshcat's viewer script inlined, the commands embedded."""
+    def page_groups(self) -> list:
+        """What a page steps through: the groups, else the view's root when it holds more than one grasp."""
+        if self.groups:
+            return list(self.groups)
+        return [self._root] if self._root.num_grasps > 1 else []
+
+    def page_commands(self, groups=None) -> list[dict]:
+        """The commands plus the page's opening state for ``groups`` (default page_groups): every group
+        but the first and every grasp but each group's first hidden (meshcat ``visible`` false), and
+        the camera framing the first group."""
+        groups = self.page_groups() if groups is None else groups
+        extra = []
+        for k, grp in enumerate(groups):
+            if k and grp.path:
+                extra.append(_visible(grp.path, False))
+            extra += [_visible(p, False) for p in grp.grasp_paths[1:]]
+        if groups:
+            extra += groups[0].camera()
+        return self.commands + extra
+
+    def write_html(self, path: str, panel: bool | None = None) -> str:
+        """A self-contained page: meshcat's viewer script inlined, the commands embedded. With
+        ``panel`` (default: when page_groups is not empty) it opens on one group and one grasp, the
+        camera framing that group, with a control panel to step through groups and grasps."""
         import umsgpack
 
         import meshcat
 
+        groups = self.page_groups()
+        if panel and not groups:
+            groups = [self._root]
+        elif panel is False:
+            groups = []
         js = os.path.join(os.path.dirname(meshcat.__file__), "viewer", "dist", "main.min.js")
         with open(js) as f:
             main_js = f.read()
         cmds = "\n".join(
             "viewer.handle_command_bytearray(Uint8Array.from(atob(\"%s\"), c => c.charCodeAt(0)));"
-            % base64.b64encode(umsgpack.packb(c)).decode("ascii") for c in self.commands)
-        html = ("<!DOCTYPE html>\n<html><head><meta charset=utf-8><title>cordex-warp</title>"
-                "<style>body{margin:0} #meshcat-pane{width:100vw;height:100vh;overflow:hidden}</style></head>"
-                "<body><div id=\"meshcat-pane\"></div>\n<script>\n" + main_js + "\n</script>\n<script>\n"
-                "var viewer = new MeshCat.Viewer(document.getElementById(\"meshcat-pane\"));\n" + cmds + "\n</script></body></html>\n")
+            % base64.b64encode(umsgpack.packb(c)).decode("ascii") for c in self.page_commands(groups))
+        if not groups:
+            html = ("<!DOCTYPE html>\n<html><head><meta charset=utf-8><title>cordex-warp</title>"
+                    "<style>body{margin:0} #meshcat-pane{width:100vw;height:100vh;overflow:hidden}</style></head>"
+                    "<body><div id=\"meshcat-pane\"></div>\n<script>\n" + main_js + "\n</script>\n<script>\n"
+                    "var viewer = new MeshCat.Viewer(document.getElementById(\"meshcat-pane\"));\n" + cmds + "\n</script></body></html>\n")
+        else:
+            data = {"groups": [{"label": g.label, "path": g.path, "grasps": g.grasp_paths, "labels": g.grasp_labels,
+                                "camera": g.camera()} for g in groups]}
+            data_json = json.dumps(data).replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
+            options = "".join(f"<option value=\"{k}\">{_html.escape(g.label)}</option>" for k, g in enumerate(groups))
+            html = ("<!DOCTYPE html>\n<html><head><meta charset=utf-8><title>cordex-warp</title>"
+                    "<style>body{margin:0} #meshcat-pane{width:100vw;height:100vh;overflow:hidden}" + _PANEL_CSS + "</style></head>"
+                    "<body><div id=\"meshcat-pane\"></div>\n" + _PANEL_HTML.replace("{options}", options).replace(
+                        "{multi}", "" if len(groups) > 1 else " style=\"display:none\"")
+                    + "\n<script type=\"application/json\" id=\"cordex-data\">" + data_json + "</script>\n"
+                    "<script>\n" + main_js + "\n</script>\n<script>\n"
+                    "var viewer = new MeshCat.Viewer(document.getElementById(\"meshcat-pane\"));\n" + _TARGET_JS + "\n"
+                    + cmds + "\n</script>\n<script>\n" + _PANEL_JS + "\n</script></body></html>\n")
         from .hands.formats import write_text_atomic
 
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -183,6 +327,66 @@ class SceneView:
         for c in self.commands:
             vis.window.send(_Lowered(c))
         return vis, vis.url()
+
+
+# the control panel of a page of groups: plain HTML/JS driving meshcat through viewer.handle_command
+_PANEL_CSS = ("#cordex-panel{position:fixed;top:8px;left:8px;z-index:10;background:rgba(255,255,255,.9);color:#222;"
+              "font:13px/1.5 sans-serif;padding:6px 9px;border-radius:5px;box-shadow:0 1px 4px rgba(0,0,0,.3);"
+              "user-select:none}#cordex-panel button{min-width:26px}#cordex-panel select{max-width:220px}"
+              "#cx-grasp{display:inline-block;min-width:150px;text-align:center}")
+_PANEL_HTML = ("<div id=\"cordex-panel\">"
+               "<div{multi}>object <button id=\"cx-gprev\" title=\"previous object (up)\">&lsaquo;</button> "
+               "<select id=\"cx-group\">{options}</select> "
+               "<button id=\"cx-gnext\" title=\"next object (down)\">&rsaquo;</button></div>"
+               "<div>grasp <button id=\"cx-prev\" title=\"previous grasp (left)\">&lsaquo;</button> "
+               "<span id=\"cx-grasp\"></span> <button id=\"cx-next\" title=\"next grasp (right)\">&rsaquo;</button></div>"
+               "<div><label><input type=\"checkbox\" id=\"cx-all\"> show all grasps</label></div></div>")
+# meshcat 0.3's viewer has no "set_target" command: handle it (the orbit target, in the camera's y-up frame)
+_TARGET_JS = """(function () {
+  var base = viewer.handle_command.bind(viewer);
+  viewer.handle_command = function (cmd) {
+    if (cmd.type === "set_target") {
+      viewer.controls.target.set(cmd.value[0], cmd.value[1], cmd.value[2]);
+      viewer.controls.update();
+      viewer.set_dirty();
+    } else {
+      base(cmd);
+    }
+  };
+})();"""
+_PANEL_JS = """(function () {
+  var G = JSON.parse(document.getElementById("cordex-data").textContent).groups;
+  var st = {g: 0, i: 0, all: false};
+  var sel = document.getElementById("cx-group"), lab = document.getElementById("cx-grasp");
+  var all = document.getElementById("cx-all");
+  function send(c) { viewer.handle_command(c); }
+  function vis(p, v) { if (p) send({type: "set_property", path: p, property: "visible", value: v}); }
+  function show(g, i, cam) {
+    g = ((g % G.length) + G.length) % G.length;
+    var grp = G[g], n = grp.grasps.length;
+    i = n ? ((i % n) + n) % n : 0;
+    G.forEach(function (o, k) { vis(o.path, k === g); });
+    grp.grasps.forEach(function (p, j) { vis(p, st.all || j === i); });
+    if (cam) grp.camera.forEach(send);
+    st.g = g; st.i = i; sel.value = String(g);
+    lab.textContent = !n ? "none" : st.all ? "all " + n : (i + 1) + "/" + n + " \\u00b7 " + grp.labels[i];
+  }
+  sel.onchange = function () { show(+sel.value, 0, true); sel.blur(); };
+  document.getElementById("cx-gprev").onclick = function () { show(st.g - 1, 0, true); };
+  document.getElementById("cx-gnext").onclick = function () { show(st.g + 1, 0, true); };
+  document.getElementById("cx-prev").onclick = function () { show(st.g, st.i - 1, false); };
+  document.getElementById("cx-next").onclick = function () { show(st.g, st.i + 1, false); };
+  all.onchange = function () { st.all = all.checked; show(st.g, st.i, false); };
+  document.addEventListener("keydown", function (e) {
+    var t = e.target && e.target.tagName;
+    if (t === "SELECT" || t === "TEXTAREA" || (t === "INPUT" && e.target.type !== "checkbox")) return;
+    var k = {ArrowLeft: [0, -1], ArrowRight: [0, 1], ArrowUp: [-1, 0], ArrowDown: [1, 0]}[e.key];
+    if (!k) return;
+    e.preventDefault();
+    if (k[0]) show(st.g + k[0], 0, true); else show(st.g, st.i + k[1], false);
+  });
+  show(0, 0, false);
+})();"""
 
 
 class _Root:
