@@ -16,17 +16,20 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import warp as wp
 
+from .config import setting, validate
 from .errors import CordexError
 from .geometry import ObjectBatch
 from .hands.model import SEGMENTS
 from .kernels.fk import HandArrays, full_joint_q
 from .kernels.losses import TERMS, EnergyData, EnergyModel, energy_and_gradient, energy_data, grasp_energy, grasp_metrics
 from .kernels.optimize import _accept, _resample, _step_q, _step_quat, _step_vec3, _tick
+from .grasps import ARRAYS as GRASP_ARRAYS
 from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_between, xyzw_to_wxyz
 
 # Measured on every category's default object, both hands, 24 grasps each (CPU, 300 iterations):
@@ -39,32 +42,56 @@ DEFAULT_WEIGHTS = {"prior": 1.0e5, "stab": 1000.0, "aux": 3000.0, "joint": 10.0,
 DEFAULT_ALPHA = 2.0e-4  # m^2: a 90 degree normal mismatch costs as much as a 1.4 cm offset
 
 
-@dataclass
+@dataclass(kw_only=True)
 class AdaptConfig:
-    iterations: int = 300
-    step_size: float = 0.01  # per RMS-normalised step: metres, radians, quaternion units
-    step_decay: float = 0.95
-    temperature: float = 18.0
-    temp_decay: float = 0.95
-    ema: float = 0.9  # DexGraspNet: 0.98; a shorter memory converges faster at a few hundred iterations
-    switch_prob: float = 0.5
-    contact_segments: tuple = ("middle", "distal")  # links whose candidate points a finger may contact with
-    switch_until: float = 0.75  # fraction of the iterations after which candidates stay fixed
-    init_close: tuple = (0.0, 0.5)  # pre-shapes: the open pose closed by this fraction of the range
-    init_offset: float = 0.02  # metres: normal offset of the second correspondence of each pad
-    init_lift: float = 0.005  # metres: the start is lifted this far off the surface
-    joint_jitter: float = 0.1
-    init_candidates: int = 16  # starts tried per grasp; the one of lowest energy is optimised
-    num_samples: int = 2048
-    seed: int = 0
-    close_gap: float | None = 0.0005  # after optimising, close every finger until within this of the surface (None: off)
-    close_step: float = 0.002  # radians: the smallest closing step (steps are conservative advancement, see _close_fingers)
-    close_steps: int = 48  # at most this many closing steps
-    oversample: int = 2  # optimise this many times the grasps asked for; keep those passing grasp_checks, then lowest energy
-    select_contact: float = 0.002  # metres: with oversample, a finger with a target "touches" within this (grasp_checks)
-    select_penetration: float = 0.001  # metres: with oversample, interpenetration below this passes
-    weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
-    alpha: float = DEFAULT_ALPHA
+    """Settings of the Adapt stage (``--set adapt.KEY=VALUE``)."""
+
+    SECTION: ClassVar[str] = "adapt"
+    num: int = setting(4, min=1, help="grasps returned per object")
+    iterations: int = setting(300, min=0, help="optimiser iterations")
+    oversample: int = setting(2, min=1, max=64, help="optimise this many times --num grasps per object and keep --num: "
+                              "those whose fingers with targets touch without interpenetrating first, then the lowest energy")
+    num_samples: int = setting(2048, min=16, option="--samples", help="object surface samples for the penetration term")
+    seed: int = setting(0, min=0, help="random seed (starts, candidate resampling, Metropolis)")
+    step_size: float = setting(0.01, min=0, min_exclusive=True, cli=False,
+                               help="initial RMS-normalised step: metres, radians, quaternion units")
+    step_decay: float = setting(0.95, min=0, max=1, cli=False, help="step decay factor, 60 times over the run")
+    temperature: float = setting(18.0, min=0, cli=False, help="initial Metropolis temperature (energy units)")
+    temp_decay: float = setting(0.95, min=0, max=1, cli=False, help="temperature decay factor, 200 times over the run")
+    # DexGraspNet: 0.98; a shorter memory converges faster at a few hundred iterations
+    ema: float = setting(0.9, min=0, max=1, cli=False, help="EMA factor of the squared gradient")
+    switch_prob: float = setting(0.5, min=0, max=1, cli=False, help="probability per step of resampling a finger's candidate")
+    contact_segments: tuple = setting(("middle", "distal"), items=None, cli=False,
+                                      help="links whose candidate points a finger may contact with (middle, distal)")
+    switch_until: float = setting(0.75, min=0, max=1, cli=False, help="fraction of the iterations after which candidates stay fixed")
+    init_close: tuple = setting((0.0, 0.5), cli=False, help="pre-shapes: the open pose closed by a fraction in this range")
+    init_offset: float = setting(0.02, min=0, cli=False, help="metres: normal offset of the second correspondence of each pad")
+    init_lift: float = setting(0.005, min=0, cli=False, help="metres: the start is lifted this far off the surface")
+    joint_jitter: float = setting(0.1, min=0, cli=False, help="radians: noise on the pre-shape's joints")
+    init_candidates: int = setting(16, min=1, cli=False, help="starts tried per grasp; the one of lowest energy is optimised")
+    close_gap: float | None = setting(0.0005, min=0, cli=False, help="metres: after optimising, close every finger until "
+                                      "within this of the surface (none: off)")
+    close_step: float = setting(0.002, min=0, min_exclusive=True, cli=False, help="radians: the smallest closing step")
+    close_steps: int = setting(48, min=0, cli=False, help="at most this many closing steps")
+    select_contact: float = setting(0.002, min=0, cli=False, help="metres: with oversample, a finger with a target touches within this")
+    select_penetration: float = setting(0.001, min=0, cli=False, help="metres: with oversample, interpenetration below this passes")
+    weights: dict = setting(factory=lambda: dict(DEFAULT_WEIGHTS), cli=False,
+                            help="energy term weights: prior, stab, aux, joint, pen, spen")
+    alpha: float = setting(DEFAULT_ALPHA, min=0, cli=False, help="m^2: weight of the normal mismatch in the contact prior")
+    objects_per_shard: int = setting(16, min=1, cli=False, help="objects adapted together in one launch (one shard of the job)")
+
+    def __post_init__(self):
+        validate(self)
+        if len(self.init_close) != 2 or not 0 <= self.init_close[0] <= self.init_close[1] <= 1:
+            raise CordexError("adapt.init_close", "needs two fractions 0 <= a <= b <= 1")
+        bad = [s for s in self.contact_segments if s not in SEGMENTS]
+        if bad or not self.contact_segments:
+            raise CordexError("adapt.contact_segments", f"choose among {', '.join(SEGMENTS)}")
+        for k, v in self.weights.items():
+            if k not in TERMS:
+                raise CordexError(f"adapt.weights.{k}", f"unknown energy term (terms: {', '.join(TERMS)})")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+                raise CordexError(f"adapt.weights.{k} {v!r}", "must be a number >= 0")
 
     @property
     def step_every(self) -> int:
@@ -486,57 +513,167 @@ def _frame_with_y(u):
 
 
 
-def adapt_files(hand_name: str, object_paths: list[str], contact_paths: list[str], num: int, out: str,
-                device=None, config: AdaptConfig | None = None, annotations: str | None = None) -> dict:
-    """Read a hand, objects (USD) and contact files, adapt ``num`` grasps per object, write ``out``."""
-    import time
+# ----------------------------------------------------------------------------------- the stage
+def _worst_finger(x: np.ndarray) -> np.ndarray:
+    """(N,) the largest entry per row of (N, F), ignoring NaN (NaN where a row is all NaN)."""
+    out = np.where(np.isnan(x), -np.inf, x).max(axis=1) if x.size else np.full(len(x), np.nan)
+    return np.where(np.isfinite(out), out, np.nan)
 
+
+def grasp_summary(gs, hand) -> dict:
+    """Medians of a grasp set: where the fingers with targets touch (contact distance: their
+    closest contact candidate to the surface) and how far they end from their targets, the
+    interpenetration, the energy; and the share that touch without interpenetrating (< 2 mm,
+    < 1 mm: :func:`grasp_checks` without the joint limits)."""
+    a = gs.arrays
+    cd, td = _worst_finger(a["contact_distance"]) * 1000, _worst_finger(a["target_distance"]) * 1000
+    pen = a["penetration"] * 1000
+    q = a["q"]
+    viol = np.maximum(np.maximum(q - hand.upper, hand.lower - q), 0).max(1) if len(q) else np.zeros(0)
+
+    def med(x):
+        return float(np.nanmedian(x)) if len(x) and np.isfinite(x).any() else None
+
+    return {"grasps": int(len(q)), "contact_distance_mm": med(cd), "target_distance_mm": med(td), "penetration_mm": med(pen),
+            "energy": med(a["energy"]), "energy_initial": med(a["energy_initial"]),
+            "within_2mm_and_1mm": float(np.mean((np.nan_to_num(cd, nan=0.0) < 2.0) & (pen < 1.0))) if len(q) else 0.0,
+            "joints_within_limits": bool(np.all(viol <= 1e-6))}
+
+
+def adapt_shard(ctx, shard, settings) -> dict:
+    """Shard function of the Adapt stage: one hand, a group of objects in one launch.
+
+    ``args``: ``hand`` (built-in name) or ``hand_file`` (a cordex hand USD, relative), ``objects``
+    (``id``, ``object``, ``contacts``: relative paths), and ``outputs`` (one grasp set per object) or
+    ``output`` (one grasp set of the group)."""
+    from .config import from_dict
     from .contacts import ContactSet
-    from .grasps import save_grasps
+    from .grasps import GraspSet
     from .hands import load_hand
+    from .npz_io import sha256_file
     from .scenes.object_usd import read_object_usd
     from .warp_setup import init_warp
 
-    if num < 1:
-        raise CordexError(f"--num {num}", "must be >= 1")
+    a = shard.args
+    cfg = from_dict(AdaptConfig, settings["adapt"], "adapt settings")
+    device = init_warp(ctx.device)
+    hand = load_hand(a["hand"]) if a.get("hand") else load_hand(ctx.path(a["hand_file"]))
+    obj_paths = [ctx.path(o["object"]) for o in a["objects"]]
+    con_paths = [ctx.path(o["contacts"]) for o in a["objects"]]
+    assets = [read_object_usd(p) for p in obj_paths]
+    sets = []
+    for o, asset, cp in zip(a["objects"], assets, con_paths):
+        if asset.name != o["id"]:
+            raise CordexError(obj_paths[len(sets)], f"holds object '{asset.name}', not '{o['id']}'")
+        cs = ContactSet.load(cp)
+        cs.validate(cp, asset)
+        if cs.object_name and cs.object_name != asset.name:
+            raise CordexError(cp, f"contacts are for object '{cs.object_name}', not '{asset.name}'")
+        sets.append(cs)
+    t0 = time.perf_counter()
+    ad = Adapter(hand, assets, sets, device, cfg)
+    res = ad.run(cfg.num)
+    seconds = time.perf_counter() - t0
+    meta = {"hand": hand.name, "hand_source": "builtin" if a.get("hand") else ctx.path(a["hand_file"]),
+            "actuated": list(hand.actuated), "joints": hand.joint_names, "fingers": list(hand.fingers), "terms": list(TERMS),
+            "hand_point_links": [hand.links[i].name for i in hand.points.link],
+            "objects": [{"id": o["id"], "name": asset.name, "path": p, "sha256": sha256_file(p)}
+                        for o, asset, p in zip(a["objects"], assets, obj_paths)],
+            "contacts": con_paths, "config": settings["adapt"], "weights": ad.weights, "device": str(device)}
+    gs = GraspSet(meta, {k: res[k] for k in res if k in GRASP_ARRAYS})
+    if "outputs" in a:
+        for o, rel in zip(a["objects"], a["outputs"]):
+            gs.select(gs.of_object(o["id"])).save(ctx.path(rel))
+    else:
+        gs.save(ctx.path(a["output"]))
+    per_object = {o["id"]: grasp_summary(gs.select(gs.of_object(o["id"])), hand) for o in a["objects"]}
+    return {"hand": hand.name, "seconds": round(seconds, 3), "grasps": len(gs), "objects": per_object}
+
+
+def adapt_job(cfg: AdaptConfig, hand: str | None, hand_file: str | None, objects: list[dict], out_of=None,
+              output_of=None) -> "StageJob":  # noqa: F821
+    """The Adapt stage's job: ``objects`` (``id``, ``object``, ``contacts``, relative to the root) in
+    groups of ``cfg.objects_per_shard``, in the given order; each shard writes ``out_of(id)`` per
+    object, or ``output_of(group index)`` for the group."""
+    from .config import to_dict
+    from .jobs import Shard, StageJob
+
+    name = hand or os.path.splitext(os.path.basename(hand_file))[0]
+    shards = []
+    step = cfg.objects_per_shard
+    for g in range(0, len(objects), step):
+        group = objects[g:g + step]
+        args = {"hand": hand, "hand_file": hand_file, "objects": group}
+        if out_of is not None:
+            args["outputs"] = [out_of(o["id"]) for o in group]
+        else:
+            args["output"] = output_of(g // step)
+        inputs = [o["object"] for o in group] + [o["contacts"] for o in group] + ([hand_file] if hand_file else [])
+        shards.append(Shard(key=f"{name}/{g // step:05d}", args=args, inputs=tuple(inputs),
+                            outputs=tuple(args["outputs"] if out_of is not None else [args["output"]]),
+                            size=len(group) * cfg.num, gpu=True))
+    return StageJob(name="adapt", settings={"adapt": to_dict(cfg)}, shards=tuple(shards), fn=adapt_shard, unit="grasps")
+
+
+def adapt_files(hand_name: str, object_paths: list[str], contact_paths: list[str], num: int | None, out: str,
+                device=None, config: AdaptConfig | None = None, annotations: str | None = None, executor=None,
+                progress=None, restart: bool = False) -> dict:
+    """Read a hand, objects (USD) and contact files, adapt ``num`` grasps per object, write ``out``.
+
+    Resumable: the groups of ``objects_per_shard`` objects finished wait in ``<out>.parts/`` and a
+    killed run picks up there; the grasp set appears, whole, at the end."""
+    import dataclasses
+    import shutil
+
+    from .grasps import GraspSet
+    from .hands import BUILTIN, export_hand, load_hand
+    from .jobs import Ledger, run_stage
+    from .warp_setup import init_warp
+
+    cfg = config or AdaptConfig()
+    if num is not None:
+        if num < 1:
+            raise CordexError(f"--num {num}", "must be >= 1")
+        cfg = dataclasses.replace(cfg, num=int(num))
     if len(contact_paths) != len(object_paths):
         raise CordexError("--contacts", f"give one contacts file per object ({len(object_paths)} objects, {len(contact_paths)} contacts)")
     if not out.endswith(".npz"):
         raise CordexError(out, "the grasp set is written as .npz")
+    if os.path.isdir(out):
+        raise CordexError(out, "is a folder; the grasp set is a file")
+    for p in list(object_paths) + list(contact_paths):
+        if not os.path.isfile(p):
+            raise CordexError(p, "no such file")
     device = init_warp(device)
     hand = load_hand(hand_name, annotations)
-    assets = [read_object_usd(p) for p in object_paths]
-    sets = []
-    for a, cp in zip(assets, contact_paths):
-        cs = ContactSet.load(cp)
-        cs.validate(cp, a)
-        if cs.object_name and cs.object_name != a.name:
-            raise CordexError(cp, f"contacts are for object '{cs.object_name}', not '{a.name}'")
-        sets.append(cs)
-    cfg = config or AdaptConfig()
+    from .scenes.object_usd import read_object_usd
+
+    ids = [read_object_usd(p).name for p in object_paths]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise CordexError("--object", f"object '{dup[0]}' is given twice")
+    parts = out + ".parts"
+    led = Ledger.read(parts, "job.json", "cordex-adapt-job", 1, "adaptation job")
     t0 = time.time()
-    ad = Adapter(hand, assets, sets, device, cfg)
-    res = ad.run(num)
+    with led.lock():
+        if restart:
+            led.forget("adapt")
+        hand_file = None
+        if hand_name not in BUILTIN:
+            hand_file = f"{hand.name}.usda"
+            if not os.path.exists(os.path.join(parts, hand_file)):
+                export_hand(hand, "usd", os.path.join(parts, hand_file))
+        objects = [{"id": i, "object": os.path.relpath(os.path.abspath(p), led.root),
+                    "contacts": os.path.relpath(os.path.abspath(c), led.root)} for i, p, c in zip(ids, object_paths, contact_paths)]
+        job = adapt_job(cfg, hand.name if hand_name in BUILTIN else None, hand_file, objects,
+                        output_of=lambda g: os.path.join("shards", f"group_{g:05d}.npz"))
+        res = run_stage(led, job, executor, device, progress, redo_hint="rerun with --restart")
+        merged = GraspSet.concat([GraspSet.load(os.path.join(parts, s.outputs[0])) for s in job.shards])
+        merged.save(out)
+    shutil.rmtree(parts, ignore_errors=True)
     seconds = time.time() - t0
-    meta = {"hand": hand.name, "hand_source": hand.source, "actuated": list(hand.actuated), "joints": hand.joint_names,
-            "fingers": list(hand.fingers), "terms": list(TERMS),
-            "hand_point_links": [hand.links[i].name for i in hand.points.link],
-            "objects": [{"name": a.name, "path": os.path.abspath(p)} for a, p in zip(assets, object_paths)],
-            "contacts": [os.path.abspath(c) for c in contact_paths],
-            "config": {k: (v if not isinstance(v, tuple) else list(v)) for k, v in cfg.__dict__.items()},
-            "weights": ad.weights, "device": str(device)}
-    save_grasps(out, meta, res)
-    cd = np.nanmax(res["contact_distance"], axis=1) * 1000
-    pen = res["penetration"] * 1000
-    per_object = []
-    for o, a in enumerate(assets):
-        sel = res["object_index"] == o
-        per_object.append({"object": a.name, "grasps": int(sel.sum()),
-                           "contact_distance_mm": float(np.nanmedian(cd[sel])), "penetration_mm": float(np.median(pen[sel])),
-                           "energy": float(np.median(res["energy"][sel]))})
-    return {"grasps": int(len(cd)), "out": out, "hand": hand.name, "device": str(device), "iterations": cfg.iterations,
-            "contact_distance_mm": float(np.nanmedian(cd)), "penetration_mm": float(np.median(pen)),
-            "energy_initial": float(np.median(res["energy_initial"])), "energy": float(np.median(res["energy"])),
-            "within_2mm_and_1mm": float(np.mean((cd < 2.0) & (pen < 1.0))),
-            "joints_within_limits": bool(np.all(res["joint_violation"] <= 1e-6)),
-            "seconds": round(seconds, 3), "grasps_per_s": round(len(cd) / max(seconds, 1e-9), 2), "objects": per_object}
+    s = grasp_summary(merged, hand)
+    per_object = [{"object": i, **grasp_summary(merged.select(merged.of_object(i)), hand)} for i in ids]
+    return {**s, "out": out, "hand": hand.name, "device": str(device), "iterations": cfg.iterations,
+            "seconds": round(seconds, 3), "grasps_per_s": round(len(merged) / max(seconds, 1e-9), 2),
+            "optimise_seconds": round(res.seconds, 3), "resumed_groups": res.reused, "objects": per_object}

@@ -15,7 +15,7 @@ import click
 import numpy as np
 
 from . import __version__
-from .errors import CordexError
+from .errors import CordexError, check_output
 
 
 def _emit(as_json: bool, data: dict, human: str):
@@ -36,7 +36,7 @@ def _json_default(o):
 
 
 class _Group(click.Group):
-    """Turns CordexError into a clean message and exit status 2."""
+    """Turns CordexError and click's usage errors into one ``error:`` line and exit status 2."""
 
     def invoke(self, ctx):
         try:
@@ -45,8 +45,54 @@ class _Group(click.Group):
             click.echo(f"error: {e}", err=True)
             ctx.exit(2)
 
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.exceptions.UsageError as e:
+            where = f" (see `{e.ctx.command_path} --help`)" if e.ctx is not None else ""
+            click.echo(f"error: {e.format_message()}{where}", err=True)
+            rv = 2
+        except click.exceptions.ClickException as e:
+            click.echo(f"error: {e.format_message()}", err=True)
+            rv = e.exit_code
+        except click.exceptions.Abort:
+            click.echo("error: aborted", err=True)
+            rv = 1
+        if not standalone_mode:
+            return rv
+        sys.exit(rv if isinstance(rv, int) else 0)
+
 
 json_option = click.option("--json", "as_json", is_flag=True, help="Print a machine-readable JSON summary.")
+set_option = click.option("--set", "sets", multiple=True, metavar="SECTION.KEY=VALUE",
+                          help="Any setting, e.g. --set adapt.iterations=100 (repeatable; `cordex settings` lists them).")
+restart_option = click.option("--restart", is_flag=True, help="Discard the recorded work of an earlier run with other settings.")
+device_option = click.option("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu).")
+
+
+def executor_options(fn):
+    fn = click.option("--address", default=None, help="Ray cluster head HOST:PORT (or 'auto'), with --executor ray.")(fn)
+    return click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+                        help="Run the shards here, one after the other, or as tasks on a Ray cluster.")(fn)
+
+
+def _progress(as_json: bool):
+    from .jobs import tqdm_progress
+
+    return None if as_json else tqdm_progress
+
+
+def _config(cls, kwargs: dict, sets, rename=None):
+    """A stage config from the options the user gave and ``--set SECTION.KEY=VALUE`` of its section."""
+    from .config import build, parse_sets, values_of
+
+    parsed = parse_sets(sets)
+    section = cls.SECTION
+    other = sorted(set(parsed) - {section})
+    if other:
+        raise CordexError(f"--set {other[0]}.…", f"this command takes settings of '{section}' only")
+    values, labels = values_of(kwargs, cls, rename)
+    return build(cls, values, parsed.get(section), labels)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -60,62 +106,149 @@ def main():
       hands     built-in Shadow / Inspire hands, any MJCF/URDF hand, export
       contacts  candidate contacts per fingertip (from labelled regions, for now)
       adapt     batched grasp optimisation in Warp kernels
+      verify    batched Newton verification under six pushes
       render    RGB-D datasets by Warp ray casting
       export-usd  a grasp as a portable USD scene
       view      meshcat viewer (live, or a static --html page)
-      run       the main job on a built-in default
+      run       the main job over a run directory (resumable); status shows its progress
+      settings  every setting of every stage, with its default
     """
 
 
 # ----------------------------------------------------------------------------------- run
+def _run_options(fn):
+    from .adapt import AdaptConfig
+    from .config import click_options
+    from .objects import ObjectsConfig
+    from .pipeline import RunConfig
+    from .render import RenderConfig
+
+    for deco in (click_options(RenderConfig, only=["views"]), click_options(AdaptConfig, only=["num", "iterations"],
+                                                                             rename={"num": "--grasps"}),
+                 click_options(RunConfig), click_options(ObjectsConfig, only=["count"])):
+        fn = deco(fn)
+    return fn
+
+
 @main.command("run")
-@click.option("--out", default="cordex_out", show_default=True, help="Output folder.")
-@click.option("--count", default=2, show_default=True, help="Objects per category.")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--out", default="cordex_out", show_default=True, help="The run directory (created, or resumed).")
+@_run_options
+@click.option("--seed", type=int, default=None, help="Seed of every stage (objects, split, contacts, adapt, verify, render). [default: 0]")
 @click.option("--category", "categories", multiple=True, help="Restrict to these categories (repeatable).")
-@click.option("--hand", "hands", multiple=True, help="Hands to load (default: all built-in).")
-@click.option("--device", default=None, help="Warp device for the batched kernels (default: cuda:0 if present, else cpu).")
-@click.option("--newton/--no-newton", default=True, show_default=True, help="Load every written USD file in Newton as a check.")
-@click.option("--grasps", default=4, show_default=True, help="Grasps per object and hand to adapt (0: skip).")
-@click.option("--iterations", default=200, show_default=True, help="Optimiser iterations.")
-@click.option("--views", default=4, show_default=True, help="RGB-D views per object to render (0: skip).")
-@click.option("--verify/--no-verify", default=True, show_default=True, help="Verify the adapted grasps in Newton.")
+@click.option("--hand", "hands", multiple=True, help="Hands (repeatable; default: every built-in hand).")
+@set_option
+@restart_option
+@click.option("--from", "from_stage", default=None, metavar="STAGE",
+              help="Redo this stage and every stage that depends on it (hands, objects, check, split, contacts, adapt, "
+                   "verify, scenes, render).")
+@device_option
+@executor_options
 @json_option
-def run_cmd(out, count, seed, categories, hands, device, newton, grasps, iterations, views, verify, as_json):
-    """Main job: objects of every category, hands, USD assets; contacts, adapted grasps, their
-    verification in Newton, grasp scenes and a viewer page per hand; a small RGB-D dataset; then a summary.
+def run_cmd(out, seed, categories, hands, sets, restart, from_stage, device, executor, address, as_json, **opts):
+    """Main job over a run directory: objects of every category, hands, USD assets; contacts,
+    adapted grasps, their verification in Newton, a scene of each object's best verified grasp and a
+    viewer page per hand; RGB-D views of every object; then a summary.
 
-    Objects and renders already written for the same seed are kept (resumable).
+    Re-running resumes every stage where it stopped; other settings are refused unless --restart
+    or --from STAGE. `cordex status DIR` shows the progress.
     """
-    from .pipeline import run_default
+    from .config import parse_sets, values_of
+    from .jobs import make_executor
+    from .pipeline import SECTIONS, RunSettings, run_pipeline
 
-    t0 = time.time()
-    log = (lambda s: None) if as_json else click.echo
-    summary = run_default(out, count=count, seed=seed, categories=list(categories) or None,
-                          hands=list(hands) or None, device=device, check_newton=newton, grasps=grasps,
-                          iterations=iterations, views=views, verify=verify, log=log)
-    summary["seconds"] = round(time.time() - t0, 2)
-    lines = [f"wrote {summary['objects']['written']} objects, kept {summary['objects']['kept']} "
-             f"({len(summary['categories'])} categories) and {len(summary['hands'])} hands to {out}"]
+    parsed = parse_sets(sets)
+    values, labels = {}, {}
+    for name, cls in SECTIONS.items():
+        v, lab = values_of(opts, cls, {"num": "--grasps"} if name == "adapt" else None)
+        values[name], labels[name] = v, lab
+    if seed is not None:
+        for name in ("objects", "split", "contacts", "adapt", "verify", "render"):
+            values[name]["seed"], labels[name]["seed"] = seed, "--seed"
+    if categories:
+        values["objects"]["categories"], labels["objects"]["categories"] = tuple(categories), "--category"
+    if hands:
+        values["run"]["hands"], labels["run"]["hands"] = tuple(hands), "--hand"
+    settings = RunSettings.build(values, parsed, labels)
+    check_output(out, "folder")
+    log = (lambda s: None) if as_json else (lambda s: click.echo(s, err=True))
+    summary = run_pipeline(out, settings, device=device, executor=make_executor(executor, address),
+                           progress=_progress(as_json), restart=restart, from_stage=from_stage, log=log)
+    lines = [f"run {out}: {summary['objects']['count']} objects ({summary['objects']['written']} written, "
+             f"{summary['objects']['kept']} kept) of {len(summary['categories'])} categories, {len(summary['hands'])} hands"]
     for h in summary["hands"]:
         lines.append(f"  hand {h['name']:8s} dof {h['dof']:2d}  joints {h['num_joints']:2d}  "
                      f"palm->middle tip {h['palm_to_middle_tip_m']:.3f} m  usd {h['usd']}")
     for c, recs in summary["categories"].items():
-        lines.append(f"  {c:13s} {len(recs)} objects  regions {', '.join(recs[0]['regions']) if recs else '-'}")
-    if newton:
-        lines.append(f"  Newton loaded {summary['newton']['loaded']} USD files ({summary['newton']['bodies']} bodies, {summary['newton']['shapes']} shapes)")
+        splits = {k: sum(r["split"] == k for r in recs) for k in ("train", "val", "test")}
+        lines.append(f"  {c:13s} {len(recs)} objects (train {splits['train']}, val {splits['val']}, test {splits['test']})  "
+                     f"regions {', '.join(recs[0]['regions']) if recs else '-'}")
+    if "newton" in summary:
+        n = summary["newton"]
+        lines.append(f"  Newton loaded {n['loaded']} USD files ({n['bodies']} bodies, {n['shapes']} shapes)")
     for a in summary.get("adapt", []):
-        lines.append(f"  adapt {a['hand']:8s} {a['grasps']} grasps in {a['seconds']} s: median contact {a['contact_distance_mm']:.1f} mm, "
-                     f"penetration {a['penetration_mm']:.1f} mm; {a['scenes']} scenes, viewer {a['view']}")
+        lines.append(f"  adapt  {a['hand']:8s} {a['grasps']} grasps: median contact {_mm(a['contact_distance_mm'])}, target "
+                     f"{_mm(a['target_distance_mm'])}, penetration {_mm(a['penetration_mm'])}; "
+                     f"{100 * (a['within_2mm_and_1mm'] or 0):.0f}% touch without interpenetrating")
         if a.get("verify"):
             v = a["verify"]
-            lines.append(f"  verify {a['hand']:8s} {v['success']}/{a['grasps']} succeed (stable {v['stable']}, functional "
-                         f"{v['functional']}), {v['grasps_per_s']} grasps/s -> {v['out']}")
+            lines.append(f"  verify {a['hand']:8s} {v['success']}/{v['grasps']} succeed (stable {v['stable']}, functional "
+                         f"{v['functional']}, avoidance contact {v['avoid_contact']}"
+                         + (f", {v['ejected']} ejected" if v["ejected"] else "") + ")")
+        if "scenes" in a:
+            lines.append(f"  scenes {a['hand']:8s} {a['scenes']} (best verified grasp of {a['scenes_verified']}); viewer {a['view']}")
     if "render" in summary:
         r = summary["render"]
-        lines.append(f"  render {r['views']} views ({r['rendered']} new) to {r['out']}")
+        lines.append(f"  render {r['views']} views ({r['rendered']} new) in {r['out']}")
+    for name, st in summary["stages"].items():
+        if st["ran"]:
+            rate = f", {st['rate']} {st['unit']}/s" if st["rate"] else ""
+            lines.append(f"  stage {name:9s} {st['ran']} shards run ({st['reused']} kept{', %d redone' % st['redone'] if st['redone'] else ''}) "
+                         f"in {st['seconds']} s{rate}")
     lines.append(f"done in {summary['seconds']} s")
     _emit(as_json, summary, "\n".join(lines))
+
+
+def _mm(v) -> str:
+    return "-" if v is None else f"{v:.1f} mm"
+
+
+@main.command("status")
+@click.argument("run_dir")
+@json_option
+def status_cmd(run_dir, as_json):
+    """Progress of a run directory: each stage's status, shards done / total, items, time."""
+    from .pipeline import run_status
+
+    s = run_status(run_dir)
+    lines = [f"{run_dir}: run format {s['version']}, cordex {s['cordex_version']}, created {s['created']}",
+             f"  hands: {', '.join(s['hands']) or '-'}; objects: {s['objects']}"]
+    for c, v in sorted(s["categories"].items()):
+        lines.append(f"    {c:13s} {v['objects']:4d}  (train {v['train']}, val {v['val']}, test {v['test']})")
+    lines.append(f"  {'stage':9s} {'status':8s} {'shards':>11s} {'items':>12s} {'seconds':>9s}  settings")
+    for st in s["stages"]:
+        shards = f"{st['shards_done']}/{st['shards_total'] if st['shards_total'] is not None else '?'}"
+        items = f"{st['items_total']} {st['unit']}" if st["items_total"] is not None else "-"
+        lines.append(f"  {st['stage']:9s} {st['status']:8s} {shards:>11s} {items:>12s} {st['seconds']:9.1f}  {st['settings_hash']}")
+    _emit(as_json, s, "\n".join(lines))
+
+
+@main.command("settings")
+@click.argument("section", required=False)
+@json_option
+def settings_cmd(section, as_json):
+    """Every setting of every stage (or of SECTION) with its default, for --set SECTION.KEY=VALUE."""
+    from .config import settable
+    from .pipeline import SECTIONS
+
+    if section is not None and section not in SECTIONS:
+        raise CordexError(f"section '{section}'", f"unknown (sections: {', '.join(SECTIONS)})")
+    data = {name: [{"key": k, "default": d, "help": h} for k, h, d in settable(cls)]
+            for name, cls in SECTIONS.items() if section in (None, name)}
+    lines = []
+    for name, rows in data.items():
+        lines.append(f"{name}:")
+        lines += [f"  {name}.{r['key']:22s} {json.dumps(r['default']):>24s}  {r['help']}" for r in rows]
+    _emit(as_json, data, "\n".join(lines))
 
 
 # ----------------------------------------------------------------------------------- hands
@@ -178,6 +311,13 @@ def hands_export(name, fmt, out, annotations, as_json):
 
 
 # ----------------------------------------------------------------------------------- objects
+def _objects_options(fn):
+    from .config import click_options
+    from .objects import ObjectsConfig
+
+    return click_options(ObjectsConfig)(fn)
+
+
 @main.group("objects")
 def objects_grp():
     """Objects: generate categories, import meshes, inspect assets."""
@@ -203,22 +343,22 @@ def objects_categories(as_json):
 
 @objects_grp.command("generate")
 @click.option("--category", required=True, help="One of the nine categories (see `cordex objects categories`).")
-@click.option("--count", default=1, show_default=True)
-@click.option("--seed", default=0, show_default=True)
-@click.option("--start", default=0, show_default=True, help="Index of the first object of the seed's stream.")
-@click.option("--out", required=True, help="Output folder (one .usda per object).")
+@_objects_options
+@click.option("--out", required=True, help="Output folder (one .usda per object; job.json records them).")
+@restart_option
+@executor_options
 @json_option
-def objects_generate(category, count, seed, start, out, as_json):
+def objects_generate(category, out, restart, executor, address, as_json, **opts):
     """Generate COUNT objects of a category (deterministic per seed and index; resumable)."""
-    from .objects import generate_batch
+    from .jobs import make_executor
+    from .objects import ObjectsConfig, generate_batch
 
-    def progress(rec):
-        if not as_json:
-            click.echo(f"  {rec['status']:7s} {rec['path']}")
-
-    recs = generate_batch(category, count, seed, out, start=start, progress=progress)
+    cfg = _config(ObjectsConfig, opts, ())
+    check_output(out, "folder")
+    recs = generate_batch(category, cfg.count, cfg.seed, out, start=cfg.start, progress=_progress(as_json),
+                          executor=make_executor(executor, address), restart=restart)
     written = sum(r["status"] == "written" for r in recs)
-    _emit(as_json, {"category": category, "seed": seed, "out": out, "written": written, "kept": len(recs) - written, "objects": recs},
+    _emit(as_json, {"category": category, "seed": cfg.seed, "out": out, "written": written, "kept": len(recs) - written, "objects": recs},
           f"{category}: wrote {written}, kept {len(recs) - written} objects in {out}")
 
 
@@ -275,101 +415,108 @@ def contacts_grp():
     """Contact sets: K candidate contacts per fingertip, in the object frame."""
 
 
+def _contacts_options(fn):
+    from .config import click_options
+    from .contacts import ContactsConfig
+
+    return click_options(ContactsConfig)(fn)
+
+
 @contacts_grp.command("from-regions")
 @click.argument("object_usd")
 @click.option("--out", required=True, help="Output contacts .json file.")
-@click.option("--k", default=3, show_default=True, help="Candidates per finger.")
-@click.option("--seed", default=0, show_default=True)
+@_contacts_options
+@set_option
 @json_option
-def contacts_from_regions(object_usd, out, k, seed, as_json):
+def contacts_from_regions(object_usd, out, sets, as_json, **opts):
     """Candidates for the designated fingers from the object's functional region(s)."""
-    from .contacts import from_regions
+    from .contacts import ContactsConfig, from_regions
     from .scenes.object_usd import read_object_usd
 
-    cs = from_regions(read_object_usd(object_usd), object_usd, k=k, seed=seed)
+    cfg = _config(ContactsConfig, opts, sets)
+    check_output(out, "file", (".json",))
+    cs = from_regions(read_object_usd(object_usd), object_usd, k=cfg.k, seed=cfg.seed, samples=cfg.samples, spacing=cfg.spacing)
     cs.save(out)
     s = {"out": out, "object": cs.object_name, "fingers": {f: len(c["confidence"]) for f, c in cs.fingers.items()}}
     _emit(as_json, s, f"wrote {out}: " + ", ".join(f"{f} ({n} candidates)" for f, n in s["fingers"].items()))
 
 
 # ----------------------------------------------------------------------------------- adapt
+def _adapt_options(fn):
+    from .adapt import AdaptConfig
+    from .config import click_options
+
+    return click_options(AdaptConfig)(fn)
+
+
 @main.command("adapt")
 @click.option("--hand", required=True, help="Built-in hand name or hand file.")
 @click.option("--object", "objects", multiple=True, required=True, help="Object USD (repeatable; batched in one launch).")
 @click.option("--contacts", "contacts", multiple=True, required=True, help="Contacts file per object, same order.")
-@click.option("--num", default=16, show_default=True, help="Grasps per object.")
-@click.option("--iterations", default=300, show_default=True)
-@click.option("--oversample", default=2, show_default=True, type=click.IntRange(1, 64),
-              help="Optimise K x --num grasps per object and keep --num: those whose fingers with targets touch "
-                   "(< 2 mm) without interpenetrating (< 1 mm) first, then the lowest energy.")
-@click.option("--seed", default=0, show_default=True)
-@click.option("--samples", default=2048, show_default=True, help="Object surface samples for the penetration term.")
-@click.option("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu).")
+@_adapt_options
+@set_option
+@device_option
 @click.option("--annotations", default=None, help="Annotation file for an MJCF/URDF hand.")
-@click.option("--out", required=True, help="Output grasp set (.npz).")
+@click.option("--out", required=True, help="Output grasp set (.npz); finished groups wait in <out>.parts/ until the end.")
+@restart_option
+@executor_options
 @json_option
-def adapt_cmd(hand, objects, contacts, num, iterations, oversample, seed, samples, device, annotations, out, as_json):
+def adapt_cmd(hand, objects, contacts, sets, device, annotations, out, restart, executor, address, as_json, **opts):
     """Optimise NUM grasps per object against its contact candidates (physics-informed adaptation)."""
     from .adapt import AdaptConfig, adapt_files
+    from .jobs import make_executor
 
-    cfg = AdaptConfig(iterations=iterations, seed=seed, num_samples=samples, oversample=oversample)
-    s = adapt_files(hand, list(objects), list(contacts), num, out, device=device, config=cfg, annotations=annotations)
+    cfg = _config(AdaptConfig, opts, sets)
+    check_output(out, "file", (".npz",))
+    s = adapt_files(hand, list(objects), list(contacts), None, out, device=device, config=cfg, annotations=annotations,
+                    executor=make_executor(executor, address), progress=_progress(as_json), restart=restart)
     lines = [f"wrote {s['grasps']} {s['hand']} grasps to {out} in {s['seconds']} s ({s['grasps_per_s']} grasps/s on {s['device']})",
-             f"  median contact distance {s['contact_distance_mm']:.2f} mm, penetration {s['penetration_mm']:.2f} mm, "
-             f"energy {s['energy_initial']:.2f} -> {s['energy']:.3f}; {100 * s['within_2mm_and_1mm']:.0f}% within 2 mm / 1 mm"]
-    lines += [f"  {o['object']}: contact {o['contact_distance_mm']:.2f} mm, penetration {o['penetration_mm']:.2f} mm" for o in s["objects"]]
+             f"  median contact distance {_mm(s['contact_distance_mm'])}, target distance {_mm(s['target_distance_mm'])}, "
+             f"penetration {_mm(s['penetration_mm'])}, energy {s['energy_initial']:.2f} -> {s['energy']:.3f}; "
+             f"{100 * s['within_2mm_and_1mm']:.0f}% within 2 mm / 1 mm"]
+    lines += [f"  {o['object']}: contact {_mm(o['contact_distance_mm'])}, target {_mm(o['target_distance_mm'])}, "
+              f"penetration {_mm(o['penetration_mm'])}" for o in s["objects"]]
+    if s["resumed_groups"]:
+        lines.append(f"  {s['resumed_groups']} object groups taken from an earlier, interrupted run")
     _emit(as_json, s, "\n".join(lines))
 
 
 # ----------------------------------------------------------------------------------- verify
+def _verify_options(fn):
+    from .config import click_options
+    from .verify import VerifyConfig
+
+    return click_options(VerifyConfig)(fn)
+
+
 @main.command("verify")
 @click.argument("grasps")
 @click.option("--out", required=True, help="Results file (.npz); finished batches wait in <out>.parts/ until the end.")
-@click.option("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu).")
-@click.option("--batch", type=int, default=None, help="Grasps per batch (default: 4096 on a GPU, 8 on the CPU).")
+@_verify_options
+@set_option
+@device_option
 @click.option("--hand", default=None, help="Hand (built-in name or file); must be the grasp set's hand.")
-@click.option("--mode", type=click.Choice(["sequence", "parallel"]), default="sequence", show_default=True,
-              help="sequence: one world per grasp, pushes in turn; parallel: one world per grasp and direction.")
-@click.option("--epsilon", default=0.001, show_default=True, help="Functional tolerance, m.")
-@click.option("--max-displacement", default=0.02, show_default=True, help="Stability threshold, m.")
-@click.option("--max-rotation", default=None, type=float, help="Optional rotation threshold, degrees.")
-@click.option("--max-penetration", default=0.003, show_default=True, type=float,
-              help="Initial-penetration threshold, m (both ways; a negative value reports without judging).")
-@click.option("--force-scale", default=0.5, show_default=True, help="Push force in N per kg of object mass.")
-@click.option("--close-steps", default=100, show_default=True)
-@click.option("--push-steps", default=100, show_default=True)
 @click.option("--record", default=None, help="Grasp indices to record for playback, comma-separated.")
-@click.option("--restart", is_flag=True, help="Discard the finished batches of an earlier run with other settings.")
+@restart_option
+@executor_options
 @json_option
-def verify_cmd(grasps, out, device, batch, hand, mode, epsilon, max_displacement, max_rotation, max_penetration, force_scale,
-               close_steps, push_steps, record, restart, as_json):
+def verify_cmd(grasps, out, sets, device, hand, record, restart, executor, address, as_json, **opts):
     """Verify a grasp set in a batched Newton simulation: six pushes, functional and avoidance checks."""
+    from .jobs import make_executor
     from .verify import VerifyConfig, verify_grasp_set
 
     try:
         rec = [int(x) for x in record.split(",") if x.strip()] if record else None
     except ValueError:
         raise CordexError(f"--record {record}", "expected comma-separated grasp indices") from None
-    cfg = VerifyConfig(mode=mode, functional_epsilon=epsilon, max_displacement=max_displacement,
-                       max_rotation_deg=max_rotation, max_penetration=None if max_penetration < 0 else max_penetration, force_scale=force_scale, close_steps=close_steps,
-                       push_steps=push_steps)
-    t0 = time.perf_counter()
-
-    def progress(k, n, done, total, rate):
-        if as_json:
-            return
-        width = 30
-        fill = int(width * done / max(total, 1))
-        rate_s = f"{rate:8.1f} grasps/s" if rate else "   (resumed)"
-        end = "\r" if sys.stderr.isatty() and k < n else "\n"
-        click.echo(f"  [{'#' * fill}{'.' * (width - fill)}] {done}/{total} grasps, batch {k}/{n} {rate_s}  "
-                   f"{time.perf_counter() - t0:6.1f} s", err=True, nl=False)
-        click.echo(end, err=True, nl=False)
-
-    s = verify_grasp_set(grasps, out, cfg, device=device, batch=batch, hand=hand, record=rec, restart=restart,
-                         progress=progress)
+    cfg = _config(VerifyConfig, opts, sets)
+    check_output(out, "file", (".npz",))
+    s = verify_grasp_set(grasps, out, cfg, device=device, hand=hand, record=rec, restart=restart,
+                         progress=_progress(as_json), executor=make_executor(executor, address))
     lines = [f"verified {s['grasps']} grasps into {out}: {s['success']} succeed (stable {s['stable']}, functional "
              f"{s['functional']}, avoidance contact {s['avoid_contact']}); {s['grasps_per_s']} grasps/s on {s['device']}"]
+    if s["ejected"]:
+        lines.append(f"  {s['ejected']} grasps ejected the object (moved > 1 m: a contact blow-up, not a slip)")
     if s["resumed"]:
         lines.append(f"  {s['resumed']} grasps taken from an earlier, interrupted run")
     lines += [f"  recording: {r}" for r in s["recordings"]]
@@ -377,27 +524,28 @@ def verify_cmd(grasps, out, device, batch, hand, mode, epsilon, max_displacement
 
 
 # ----------------------------------------------------------------------------------- render
+def _render_options(fn):
+    from .config import click_options
+    from .render import RenderConfig
+
+    return click_options(RenderConfig)(fn)
+
+
 @main.command("render")
 @click.option("--object", "objects", multiple=True, required=True, help="Object USD file or a folder of them (repeatable).")
-@click.option("--views", default=16, show_default=True, help="Views per object.")
-@click.option("--mode", type=click.Choice(["sphere", "cube"]), default="sphere", show_default=True,
-              help="sphere: viewpoints spread on a sphere around each object; cube: the object at a random pose in a 1 m cube.")
-@click.option("--width", default=256, show_default=True)
-@click.option("--height", default=256, show_default=True)
-@click.option("--fov", default=45.0, show_default=True, help="Vertical field of view, degrees.")
-@click.option("--noise", type=click.Choice(["none", "stereo", "tof"]), default="none", show_default=True, help="Depth noise model.")
-@click.option("--points", default=4096, show_default=True, help="Object points sampled per view.")
-@click.option("--sampling", type=click.Choice(["random", "fps"]), default="random", show_default=True,
-              help="How the points are picked from the object pixels (both on the device).")
-@click.option("--shard-size", default=64, show_default=True)
-@click.option("--seed", default=0, show_default=True)
-@click.option("--device", default=None)
-@click.option("--out", required=True, help="Dataset folder (manifest.json + shard_*.npz).")
+@_render_options
+@set_option
+@device_option
+@click.option("--out", required=True, help="Dataset folder (manifest.json + <object id>/views_*.npz).")
+@restart_option
+@executor_options
 @json_option
-def render_cmd(objects, views, mode, width, height, fov, noise, points, sampling, shard_size, seed, device, out, as_json):
+def render_cmd(objects, sets, device, out, restart, executor, address, as_json, **opts):
     """Render RGB-D views (depth, RGB, part masks, normals, point samples) into a resumable dataset."""
-    from .render import RenderJob, render_dataset
+    from .jobs import make_executor
+    from .render import RenderConfig, render_dataset
 
+    cfg = _config(RenderConfig, opts, sets)
     paths = []
     for o in objects:
         if os.path.isdir(o):
@@ -407,13 +555,9 @@ def render_cmd(objects, views, mode, width, height, fov, noise, points, sampling
             paths += found
         else:
             paths.append(o)
-
-    def progress(k, n, rate):
-        if not as_json:
-            click.echo(f"  shard {k}/{n}  {rate:.1f} images/s", err=True)
-
-    job = RenderJob(paths, views, width, height, fov, mode, noise, shard_size, points, seed, sampling=sampling)
-    s = render_dataset(job, out, device=device, progress=progress)
+    check_output(out, "folder")
+    s = render_dataset(paths, out, cfg, device=device, progress=_progress(as_json), executor=make_executor(executor, address),
+                       restart=restart)
     _emit(as_json, s, f"{s['views']} views of {len(paths)} objects in {out} ({s['rendered']} rendered, {s['kept']} kept; "
                       f"{s['images_per_s']} images/s on {s['device']})")
 
@@ -423,38 +567,52 @@ def render_cmd(objects, views, mode, width, height, fov, noise, points, sampling
 @click.option("--hand", required=True, help="Built-in hand name (its USD is written beside the scene) or a hand USD file.")
 @click.option("--object", "object_usd", required=True, help="Object USD file.")
 @click.option("--grasps", required=True, help="Grasp set (.npz) from `cordex adapt`.")
-@click.option("--index", "index", type=int, default=None, help="Grasp to export (default 0).")
+@click.option("--index", "index", type=click.IntRange(min=0), default=None, help="Grasp to export (default: the object's first).")
 @click.option("--all", "all_", is_flag=True, help="Export every grasp; --out is then a folder.")
 @click.option("--contacts", default=None, help="Contacts file: candidates added as markers.")
+@click.option("--clamp", is_flag=True, help="Clamp joint values outside the hand's limits (with a warning) instead of refusing.")
 @click.option("--no-camera", is_flag=True)
 @click.option("--out", required=True, help="Scene .usda (or a folder with --all).")
 @json_option
-def export_usd_cmd(hand, object_usd, grasps, index, all_, contacts, no_camera, out, as_json):
+def export_usd_cmd(hand, object_usd, grasps, index, all_, contacts, clamp, no_camera, out, as_json):
     """Export grasps as USD scenes that reference the hand and object assets by relative paths."""
     from .contacts import ContactSet
-    from .grasps import load_grasps
+    from .grasps import GraspSet
     from .hands import export_hand, load_hand
     from .scenes.grasp_scene import write_scene_of_grasp
     from .scenes.object_usd import read_object_usd
 
+    check_output(out, "folder" if all_ else "file", () if all_ else (".usda", ".usd", ".usdc"))
     h = load_hand(hand)
     asset = read_object_usd(object_usd)
-    meta, arr = load_grasps(grasps)
+    gs = GraspSet.load(grasps)
+    meta, arr = gs.meta, dict(gs.arrays)
     if meta.get("hand") != h.name:
         raise CordexError(grasps, f"grasps are for hand '{meta.get('hand')}', not '{h.name}'")
     if arr["q"].shape[1] != h.dof:
         raise CordexError(grasps, f"grasps have {arr['q'].shape[1]} joints, hand '{h.name}' has {h.dof}")
-    names = [o["name"] for o in meta["objects"]]
-    if asset.name not in names:
-        raise CordexError(grasps, f"holds no grasps of object '{asset.name}' (objects: {', '.join(names)})")
-    mine = np.nonzero(arr["object_index"] == names.index(asset.name))[0]
+    ids = gs.object_ids
+    if asset.name not in ids:
+        raise CordexError(grasps, f"holds no grasps of object '{asset.name}' (objects: {', '.join(ids)})")
+    mine = gs.of_object(asset.name)
     if all_:
         picks = mine
     else:
-        i = 0 if index is None else index
-        if not (0 <= i < len(arr["q"])) or i not in mine:
-            raise CordexError(f"--index {i}", f"not a grasp of '{asset.name}' (valid: {mine.min()}..{mine.max()})")
+        i = int(mine[0]) if index is None else index
+        if i not in mine:
+            raise CordexError(f"--index {i}", f"not a grasp of '{asset.name}' (its grasps: {', '.join(map(str, mine[:12]))}"
+                                              f"{' ...' if len(mine) > 12 else ''})")
         picks = np.array([i])
+    over = np.maximum(np.maximum(arr["q"][picks] - h.upper, h.lower - arr["q"][picks]), 0).max(1)
+    if np.any(over > 1e-6):
+        bad = int(picks[np.argmax(over)])
+        if not clamp:
+            raise CordexError(f"{grasps} grasp {bad}", f"joint values up to {np.degrees(over.max()):.1f} degrees outside the "
+                                                        f"limits of hand '{h.name}' (--clamp to clamp them)")
+        click.echo(f"warning: clamped joint values of {int(np.sum(over > 1e-6))} grasp(s) to the limits of '{h.name}'", err=True)
+        arr["q"] = np.clip(arr["q"], h.lower, h.upper)
+        arr["q_full"] = h.full_q(arr["q"])
+    arr["root_quat"] = arr["root_quat"] / np.linalg.norm(arr["root_quat"], axis=1, keepdims=True)
     folder = out if all_ else os.path.dirname(os.path.abspath(out))
     hand_usd = hand
     if not os.path.isfile(hand):
@@ -478,26 +636,34 @@ def export_usd_cmd(hand, object_usd, grasps, index, all_, contacts, no_camera, o
 @click.argument("target")
 @click.option("--grasps", default=None, help="Grasp set to show on an object.")
 @click.option("--contacts", default=None, help="Contacts file: candidates with their confidences.")
-@click.option("--results", default=None, help="Verification results (.npz with 'success'): colours the grasps.")
+@click.option("--results", default=None, help="Verification results of the grasp set (cordex verify): colours the grasps.")
 @click.option("--recording", default=None, help="A recording (.npz: link_pose (T, L, 7), object_pose) to play back.")
 @click.option("--index", "indices", type=int, multiple=True, help="Only these grasps (repeatable).")
 @click.option("--hand", default=None, help="Hand, where the file does not say.")
 @click.option("--html", default=None, help="Write a self-contained static page instead of starting a server.")
 @click.option("--host", default="127.0.0.1", show_default=True, help="Address the meshcat server binds to.")
-@click.option("--port", type=int, default=None)
+@click.option("--port", type=click.IntRange(1, 65535), default=None)
 @json_option
 def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, host, port, as_json):
     """Show an object, a grasp set, a grasp scene or a recording in meshcat (browser).
 
     TARGET is an object or scene USD, a grasp set (.npz) or a recording (.npz).
     """
+    import signal
+
     from .viewer import build_view
 
+    if html:
+        check_output(html, "file", (".html", ".htm"))
     view = build_view(target, grasps, contacts, results, recording, list(indices) or None, hand)
     if html:
         view.write_html(html)
         _emit(as_json, {"html": html, "commands": len(view.commands)}, f"wrote {html}")
         return
+    def stop(*_):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)  # the server ends with us (atexit) on SIGTERM too, not only Ctrl-C
     vis, url = view.show_live(host, port)
     _emit(as_json, {"url": url, "commands": len(view.commands)}, f"meshcat viewer at {url} (Ctrl-C to quit)")
     try:

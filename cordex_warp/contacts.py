@@ -22,14 +22,38 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
+from .config import Choice, setting, validate
 from .errors import CordexError, read_versioned_json
 from .hands.model import FINGERS
 
 FORMAT, VERSION = "cordex-contacts", 1
 MAX_SURFACE_DISTANCE = 0.005  # metres: candidates farther than this from the surface are rejected
+FINGER_SPACING = 0.022  # metres: adjacent fingertips of a human-sized hand (Shadow 0.022, Inspire ~0.02)
+
+
+class ContactSource(Choice):
+    REGIONS = "regions"  # from the object's labelled functional regions (an oracle)
+
+
+@dataclass(kw_only=True)
+class ContactsConfig:
+    """Settings of the contacts stage (``--set contacts.KEY=VALUE``)."""
+
+    SECTION: ClassVar[str] = "contacts"
+    source: ContactSource = setting(ContactSource.REGIONS, choices=ContactSource, cli=False,
+                                    help="where candidates come from: regions (labelled functional regions)")
+    k: int = setting(3, min=1, max=32, help="candidates per finger")
+    samples: int = setting(600, min=8, max=100000, cli=False, help="surface samples of the region that are clustered")
+    spacing: float = setting(FINGER_SPACING, min=0, min_exclusive=True, cli=False,
+                             help="m: widest band per finger when fingers share a region")
+    seed: int = setting(0, min=0, help="random seed of the samples and the clustering")
+
+    def __post_init__(self):
+        validate(self)
 
 
 @dataclass
@@ -79,7 +103,7 @@ class ContactSet:
         return d
 
     def save(self, path: str):
-        from .hands.formats import write_text_atomic
+        from .npz_io import write_text_atomic
 
         write_text_atomic(path, json.dumps(self.to_json(path), indent=1))
 
@@ -99,8 +123,6 @@ class ContactSet:
             obj = os.path.join(os.path.dirname(os.path.abspath(path)), obj)
         return ContactSet(str(d.get("object_name", "")), fingers, obj, str(d.get("source", "user")), d.get("meta", {})).validate(path)
 
-
-FINGER_SPACING = 0.022  # metres: adjacent fingertips of a human-sized hand (Shadow 0.022, Inspire ~0.02)
 
 
 def from_regions(asset, object_path: str | None = None, k: int = 3, fingers=None, seed: int = 0, samples: int = 600,

@@ -34,3 +34,26 @@ def read_versioned_json(path: str, fmt: str, version: int, what: str) -> dict:
     if v > version:
         raise CordexError(path, f"{what} version {v} is newer than this cordex ({version})")
     return d
+
+
+def check_output(path: str, kind: str = "file", exts: tuple = ()) -> str:
+    """Refuse an output path that cannot be written as asked, before any work starts: a file
+    where a folder is wanted or the other way round, a parent that is a file, a wrong extension,
+    a folder without write permission. Returns the path."""
+    import os
+
+    p = os.path.abspath(path)
+    if exts and kind == "file" and not p.endswith(tuple(exts)):
+        raise CordexError(path, f"the output must end in {' or '.join(exts)}")
+    if kind == "file" and os.path.isdir(p):
+        raise CordexError(path, "is a folder; the output is a file")
+    if kind == "folder" and os.path.isfile(p):
+        raise CordexError(path, "is a file; the output is a folder")
+    parent = os.path.dirname(p)
+    while parent and not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if parent and not os.path.isdir(parent):
+        raise CordexError(path, f"cannot be written: {parent} is a file")
+    if parent and not os.access(parent, os.W_OK):
+        raise CordexError(path, f"cannot be written: no permission to write in {parent}")
+    return path

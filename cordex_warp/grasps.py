@@ -6,8 +6,9 @@ A grasp set is one NumPy ``.npz`` file (readable with ``numpy.load`` alone, no c
 key                 shape / dtype     meaning
 ==================  ================  ====================================================
 ``meta``            str (JSON)        format "cordex-grasps", version, hand name, actuated and
-                                      all joint names, fingers, objects (name + path relative
-                                      to the file), energy term names, optimiser config
+                                      all joint names, fingers, objects (id, name, path relative
+                                      to the file, SHA-256 of the object file), contacts files
+                                      (relative), energy term names, optimiser config
 ``root_pos``        (N, 3) float64    hand root (palm frame) position, object frame, metres
 ``root_quat``       (N, 4) float64    hand root orientation, (w, x, y, z), object frame
 ``q``               (N, dof) float64  actuated joint angles, in ``meta.actuated`` order
@@ -29,6 +30,7 @@ key                 shape / dtype     meaning
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -37,42 +39,157 @@ import numpy as np
 from .errors import CordexError
 from .npz_io import atomic_savez, load_npz_with_meta
 
-FORMAT, VERSION = "cordex-grasps", 2  # 2: contact_distance over all contact candidates of a finger
+# 2: contact_distance over all contact candidates of a finger; 3: objects carry their id and the
+# SHA-256 of their file, paths of contacts and hand files are relative to the grasp set
+FORMAT, VERSION = "cordex-grasps", 3
 ARRAYS = ("root_pos", "root_quat", "q", "q_full", "object_index", "hand_point", "object_candidate", "terms", "energy",
           "energy_initial", "contact_distance", "target_distance", "penetration")
 
 
+def _relative(path: str | None, folder: str) -> str | None:
+    if not path or path == "builtin":
+        return path
+    return os.path.relpath(os.path.abspath(path), folder)
+
+
+def _absolute(path: str | None, folder: str) -> str | None:
+    if not path or path == "builtin" or os.path.isabs(path):
+        return path
+    return os.path.normpath(os.path.join(folder, path))
+
+
+@dataclasses.dataclass
+class GraspSet:
+    """Grasps of one hand on one or more objects (format above); objects are joined by their id.
+
+    In memory, object, contacts and hand-source paths are absolute (or as given); on disk relative
+    to the file, so a folder of grasp sets and objects can be moved."""
+
+    meta: dict
+    arrays: dict
+
+    def __post_init__(self):
+        missing = [k for k in ARRAYS if k not in self.arrays]
+        if missing:
+            raise CordexError("grasp set", f"missing arrays {missing}")
+        n = len(self.arrays["root_pos"])
+        for k in ARRAYS:
+            if len(self.arrays[k]) != n:
+                raise CordexError("grasp set", f"array '{k}' has {len(self.arrays[k])} rows, expected {n}")
+        for o in self.meta.setdefault("objects", []):
+            o.setdefault("id", o.get("name"))
+
+    def __len__(self) -> int:
+        return len(self.arrays["root_pos"])
+
+    @property
+    def hand(self) -> str:
+        return self.meta.get("hand", "")
+
+    @property
+    def object_ids(self) -> list[str]:
+        return [o["id"] for o in self.meta["objects"]]
+
+    def of_object(self, object_id: str) -> np.ndarray:
+        """Indices of the grasps of object ``object_id``."""
+        ids = self.object_ids
+        if object_id not in ids:
+            raise CordexError(f"object '{object_id}'", f"has no grasps in this set (objects: {', '.join(ids)})")
+        return np.nonzero(self.arrays["object_index"] == ids.index(object_id))[0]
+
+    def select(self, idx) -> "GraspSet":
+        """The grasps ``idx``, with the objects they use (re-indexed)."""
+        idx = np.asarray(idx, np.int64)
+        used = sorted(set(self.arrays["object_index"][idx].tolist()))
+        remap = np.full(len(self.meta["objects"]), -1, np.int32)
+        remap[used] = np.arange(len(used))
+        arrays = {k: np.asarray(v)[idx] for k, v in self.arrays.items()}
+        arrays["object_index"] = remap[arrays["object_index"]].astype(np.int32)
+        meta = dict(self.meta, objects=[self.meta["objects"][i] for i in used])
+        if isinstance(self.meta.get("contacts"), list) and len(self.meta["contacts"]) == len(self.meta["objects"]):
+            meta["contacts"] = [self.meta["contacts"][i] for i in used]
+        return GraspSet(meta, arrays)
+
+    @staticmethod
+    def concat(sets: list["GraspSet"]) -> "GraspSet":
+        """One set of the grasps of ``sets`` (one hand), objects joined by id, in order."""
+        if not sets:
+            raise CordexError("grasp sets", "nothing to join")
+        hands = {s.hand for s in sets}
+        if len(hands) != 1:
+            raise CordexError("grasp sets", f"are of different hands ({', '.join(sorted(hands))})")
+        objects, contacts, index, arrays = [], [], {}, {k: [] for k in ARRAYS}
+        for s in sets:
+            local = []
+            for i, o in enumerate(s.meta["objects"]):
+                if o["id"] not in index:
+                    index[o["id"]] = len(objects)
+                    objects.append(o)
+                    cs = s.meta.get("contacts")
+                    contacts.append(cs[i] if isinstance(cs, list) and i < len(cs) else None)
+                local.append(index[o["id"]])
+            for k in ARRAYS:
+                v = np.asarray(s.arrays[k])
+                arrays[k].append(np.asarray(local, np.int32)[v] if k == "object_index" else v)
+        meta = dict(sets[0].meta, objects=objects, contacts=contacts)
+        return GraspSet(meta, {k: np.concatenate(v) for k, v in arrays.items()})
+
+    def save(self, path: str):
+        if not path.endswith(".npz"):
+            raise CordexError(path, "grasp sets are .npz files")
+        for k in ("root_pos", "root_quat", "q"):
+            if not np.all(np.isfinite(self.arrays[k])):
+                raise CordexError(path, f"refusing to write non-finite '{k}'")
+        folder = os.path.dirname(os.path.abspath(path))
+        meta = dict(self.meta, format=FORMAT, version=VERSION)
+        meta["objects"] = [dict(o, path=_relative(o.get("path"), folder)) for o in self.meta.get("objects", [])]
+        if isinstance(meta.get("contacts"), list):
+            meta["contacts"] = [_relative(c, folder) for c in meta["contacts"]]
+        if meta.get("hand_source"):
+            meta["hand_source"] = _relative(meta["hand_source"], folder)
+        atomic_savez(path, meta=np.array(json.dumps(meta)), **{k: np.asarray(self.arrays[k]) for k in ARRAYS})
+
+    @staticmethod
+    def load(path: str) -> "GraspSet":
+        """A grasp set, checked: joint count against its hand's actuated joints, finite poses and
+        joints, unit-norm-able quaternions, object indices in range."""
+        meta, arrays = load_npz_with_meta(path, ARRAYS, FORMAT, VERSION, "grasp set")
+        folder = os.path.dirname(os.path.abspath(path))
+        for o in meta.get("objects", []):
+            o["path"] = _absolute(o.get("path"), folder)
+            o.setdefault("id", o.get("name"))
+        if isinstance(meta.get("contacts"), list):
+            meta["contacts"] = [_absolute(c, folder) for c in meta["contacts"]]
+        if meta.get("hand_source"):
+            meta["hand_source"] = _absolute(meta["hand_source"], folder)
+        q = arrays["q"]
+        if q.ndim != 2 or arrays["root_pos"].shape != (len(q), 3) or arrays["root_quat"].shape != (len(q), 4):
+            raise CordexError(path, f"bad array shapes: root_pos {arrays['root_pos'].shape}, root_quat "
+                                    f"{arrays['root_quat'].shape}, q {q.shape} (need (N, 3), (N, 4), (N, dof))")
+        for k in ("root_pos", "root_quat", "q"):
+            if not np.issubdtype(arrays[k].dtype, np.floating):
+                raise CordexError(path, f"'{k}' must hold floats, not {arrays[k].dtype}")
+        if len(meta.get("actuated") or []) != q.shape[1]:
+            raise CordexError(path, f"q has {q.shape[1]} columns but the hand has {len(meta.get('actuated') or [])} actuated joints")
+        bad = np.nonzero(~np.all(np.isfinite(np.concatenate([arrays["root_pos"], arrays["root_quat"], q], 1)), axis=1))[0]
+        if len(bad):
+            raise CordexError(path, f"grasp {int(bad[0])} has NaN or infinite pose/joint values")
+        norms = np.linalg.norm(arrays["root_quat"], axis=1)
+        if len(norms) and norms.min() < 1e-6:
+            raise CordexError(path, f"grasp {int(np.argmin(norms))} has a zero root quaternion")
+        oi = arrays["object_index"]
+        if not np.issubdtype(oi.dtype, np.integer):
+            raise CordexError(path, f"'object_index' must hold integers, not {oi.dtype}")
+        if len(oi) and (oi.min() < 0 or oi.max() >= len(meta.get("objects", []))):
+            raise CordexError(path, f"object_index out of range for {len(meta.get('objects', []))} objects")
+        return GraspSet(meta, arrays)
+
+
 def save_grasps(path: str, meta: dict, arrays: dict):
-    if not path.endswith(".npz"):
-        raise CordexError(path, "grasp sets are .npz files")
-    missing = [k for k in ARRAYS if k not in arrays]
-    if missing:
-        raise CordexError(path, f"missing arrays {missing}")
-    n = len(arrays["root_pos"])
-    for k in ARRAYS:
-        if len(arrays[k]) != n:
-            raise CordexError(path, f"array '{k}' has {len(arrays[k])} rows, expected {n}")
-    for k in ("root_pos", "root_quat", "q"):
-        if not np.all(np.isfinite(arrays[k])):
-            raise CordexError(path, f"refusing to write non-finite '{k}'")
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    meta = dict(meta, format=FORMAT, version=VERSION)
-    meta["objects"] = [dict(o, path=os.path.relpath(os.path.abspath(o["path"]), folder) if o.get("path") else None)
-                       for o in meta.get("objects", [])]
-    atomic_savez(path, meta=np.array(json.dumps(meta)), **{k: np.asarray(arrays[k]) for k in ARRAYS})
+    GraspSet(meta, arrays).save(path)
 
 
 def load_grasps(path: str) -> tuple[dict, dict]:
     """(meta, arrays) of a grasp set; object paths in meta are made absolute."""
-    meta, arrays = load_npz_with_meta(path, ARRAYS, FORMAT, VERSION, "grasp set")
-    folder = os.path.dirname(os.path.abspath(path))
-    for o in meta.get("objects", []):
-        if o.get("path") and not os.path.isabs(o["path"]):
-            o["path"] = os.path.normpath(os.path.join(folder, o["path"]))
-    if arrays["q"].shape[1] != len(meta["actuated"]):
-        raise CordexError(path, f"q has {arrays['q'].shape[1]} columns but the hand has {len(meta['actuated'])} actuated joints")
-    bad = np.nonzero(~np.all(np.isfinite(np.concatenate([arrays["root_pos"], arrays["root_quat"], arrays["q"]], 1)), axis=1))[0]
-    if len(bad):
-        raise CordexError(path, f"grasp {int(bad[0])} has NaN or infinite pose/joint values")
-    return meta, arrays
+    g = GraspSet.load(path)
+    return g.meta, g.arrays

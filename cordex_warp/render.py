@@ -13,21 +13,23 @@ training set-up (an object at a random pose in a 1 m cube, a random camera looki
 
 from __future__ import annotations
 
-import json
+import hashlib
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import warp as wp
 
+from .config import Choice, setting, validate
 from .errors import CordexError
 from .geometry import object_mesh
 from .npz_io import atomic_savez
 from .kernels.raycast import _backproject, _depth_noise, _raycast, _sample_valid
 from .transforms import mat_to_quat, wxyz_to_xyzw
 
-DATASET_FORMAT, DATASET_VERSION = "cordex-renders", 1
+DATASET_FORMAT, DATASET_VERSION = "cordex-renders", 2  # 2: shards of one object each, keyed by object id
 
 
 @dataclass
@@ -292,122 +294,229 @@ def project(points_cam: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------- dataset
-@dataclass
-class RenderJob:
-    objects: list  # USD paths
-    views_per_object: int
-    width: int = 256
-    height: int = 256
-    fov_y_deg: float = 45.0
-    mode: str = "sphere"  # "sphere" (views around each object) or "cube" (random poses in a 1 m cube)
-    noise: str = "none"
-    shard_size: int = 64
-    points: int = 4096
-    seed: int = 0
-    sampling: str = "random"  # "random" or "fps" (farthest-point), both on the device
-    extra: dict = field(default_factory=dict)
+class ViewMode(Choice):
+    SPHERE = "sphere"  # viewpoints spread on a sphere around each object
+    CUBE = "cube"  # the object at a random pose in a 1 m cube, a random camera looking at it (the paper's set-up)
 
 
-def render_dataset(job: RenderJob, out: str, device=None, progress=None) -> dict:
-    """Render ``views_per_object`` views of every object into NumPy shards under ``out``.
+class NoiseModel(Choice):
+    NONE = "none"
+    STEREO = "stereo"
+    TOF = "tof"
 
-    Layout: ``out/manifest.json`` (format "cordex-renders", version, the job, object names and
-    paths, and the list of finished shards) and ``out/shard_NNNNN.npz`` with, for V views:
-    ``depth`` (V, H, W) float32 metres (noisy if noise is on), ``depth_clean``, ``rgb`` (V, H, W, 3)
-    uint8, ``mask`` (V, H, W) uint8 (0 background, 1 object, 2 functional, 3 avoid), ``normal``
-    (V, H, W, 3) float16 camera frame, ``intrinsics`` (V, 4), ``cam_pose`` (V, 7) camera-to-world
-    (pos + wxyz), ``object_index`` (V,), ``object_pose`` (V, 7) object-to-world, ``points``
-    (V, P, 3) float32 camera-frame samples of the object pixels (NaN where missing).
-    Every file is written atomically and a shard enters the manifest only once written, so a
-    killed run resumes where it stopped; views depend only on (seed, view index).
-    """
+
+class Sampling(Choice):
+    RANDOM = "random"
+    FPS = "fps"
+
+
+@dataclass(kw_only=True)
+class RenderConfig:
+    """Settings of the Render stage (``--set render.KEY=VALUE``)."""
+
+    SECTION: ClassVar[str] = "render"
+    views: int = setting(4, min=1, max=1_000_000, help="views per object")
+    width: int = setting(256, min=8, max=4096, help="image width, pixels")
+    height: int = setting(256, min=8, max=4096, help="image height, pixels")
+    fov_deg: float = setting(45.0, min=1.0, max=170.0, option="--fov", help="vertical field of view, degrees")
+    mode: ViewMode = setting(ViewMode.CUBE, choices=ViewMode,
+                             help="cube: the object at a random pose in a 1 m cube (training); sphere: views around it")
+    noise: NoiseModel = setting(NoiseModel.STEREO, choices=NoiseModel, help="depth noise model")
+    points: int = setting(4096, min=1, max=65536, help="object points sampled per view")
+    sampling: Sampling = setting(Sampling.RANDOM, choices=Sampling, help="how points are picked from the object pixels")
+    shard_size: int = setting(64, min=1, max=4096, help="views per shard file")
+    seed: int = setting(0, min=0, help="random seed of poses, lights, noise and point samples")
+
+    def __post_init__(self):
+        validate(self)
+
+
+def _object_seed(object_id: str) -> int:
+    return int(hashlib.sha256(object_id.encode()).hexdigest()[:8], 16)
+
+
+def render_job(cfg: RenderConfig, objects: list[dict], folder: str = "") -> "StageJob":  # noqa: F821
+    """The Render stage's job: per object (``id``, ``object``: relative path) its views in shards of
+    ``shard_size``, written to ``<folder>/<id>/views_NNNNN.npz``; views depend only on (seed,
+    object id, view index), so objects can be added to a dataset."""
+    from .config import to_dict
+    from .jobs import Shard, StageJob
+
+    shards = []
+    for o in objects:
+        for c in range(0, cfg.views, cfg.shard_size):
+            n = min(cfg.shard_size, cfg.views - c)
+            out = os.path.join(folder, o["id"], f"views_{c // cfg.shard_size:05d}.npz")
+            shards.append(Shard(key=f"{o['id']}/{c // cfg.shard_size:05d}",
+                                args={"object": o["object"], "object_id": o["id"], "first_view": c, "views": n, "output": out},
+                                inputs=(o["object"],), outputs=(out,), size=n, gpu=True))
+    return StageJob(name="render", settings={"render": to_dict(cfg)}, shards=tuple(shards), fn=render_shard, unit="views")
+
+
+def render_shard(ctx, shard, settings) -> dict:
+    """Shard function of the Render stage: views ``first_view .. first_view + views`` of one object."""
+    from .config import from_dict
     from .scenes.object_usd import read_object_usd
     from .warp_setup import init_warp
 
-    device = init_warp(device)
-    if job.views_per_object < 1:
-        raise CordexError(f"--views {job.views_per_object}", "must be >= 1")
-    if job.mode not in ("sphere", "cube"):
-        raise CordexError(f"--mode {job.mode}", "choose sphere or cube")
-    if job.sampling not in ("random", "fps"):
-        raise CordexError(f"--sampling {job.sampling}", "choose random or fps")
-    noise = DepthNoise.preset(job.noise)
-    assets = [read_object_usd(p) for p in job.objects]
-    os.makedirs(out, exist_ok=True)
-    man_path = os.path.join(out, "manifest.json")
-    cfg = asdict(job)
-    cfg["objects"] = [os.path.abspath(p) for p in job.objects]
-    manifest = {"format": DATASET_FORMAT, "version": DATASET_VERSION, "job": cfg,
-                "objects": [{"name": a.name, "path": os.path.relpath(os.path.abspath(p), os.path.abspath(out))} for a, p in zip(assets, job.objects)],
-                "shards": []}
-    if os.path.exists(man_path):
-        try:
-            old = json.load(open(man_path))
-        except json.JSONDecodeError:
-            raise CordexError(man_path, "corrupt manifest; remove the folder or pick another --out") from None
-        if old.get("job") != cfg:
-            raise CordexError(out, "holds a dataset rendered with other settings; use another --out")
-        manifest["shards"] = [s for s in old.get("shards", []) if os.path.exists(os.path.join(out, s["file"]))]
-    done = {s["file"] for s in manifest["shards"]}
-    renderer = Renderer(assets, device)
-    total = len(assets) * job.views_per_object
-    n_shards = (total + job.shard_size - 1) // job.shard_size
-    t_render, rendered = 0.0, 0
-    for s in range(n_shards):
-        name = f"shard_{s:05d}.npz"
-        if name in done:
-            continue
-        v0, v1 = s * job.shard_size, min(total, (s + 1) * job.shard_size)
-        views = _job_views(job, assets, v0, v1)
-        t = time.perf_counter()
-        res = renderer.render(views, noise, seed=job.seed * 1000003 + s)
-        pts = renderer.sample_points(res, job.points, seed=job.seed + s, method=job.sampling)
-        wp.synchronize_device(renderer.device)
-        t_render += time.perf_counter() - t
-        rendered += v1 - v0
-        arrays = {
-            "depth": res["depth"].numpy().astype(np.float32), "depth_clean": res["depth_clean"].numpy().astype(np.float32),
-            "rgb": np.clip(res["rgb"].numpy() * 255 + 0.5, 0, 255).astype(np.uint8), "mask": res["mask"].numpy().astype(np.uint8),
-            "normal": res["normal"].numpy().astype(np.float16), "intrinsics": views.intrinsics.astype(np.float64),
-            "cam_pose": views.cam_pose.astype(np.float64), "object_index": np.array([i[0][0] for i in views.instances], np.int32),
-            "object_pose": np.array([i[0][1] for i in views.instances], np.float64), "points": pts.astype(np.float32),
-        }
-        atomic_savez(os.path.join(out, name), compressed=True, **arrays)
-        manifest["shards"].append({"file": name, "first_view": v0, "views": v1 - v0})
-        manifest["shards"].sort(key=lambda x: x["first_view"])
-        from .hands.formats import write_text_atomic
-
-        write_text_atomic(man_path, json.dumps(manifest, indent=1))
-        if progress:
-            progress(s + 1, n_shards, (v1 - v0) / max(time.perf_counter() - t, 1e-9))
-    if not os.path.exists(man_path):
-        from .hands.formats import write_text_atomic
-
-        write_text_atomic(man_path, json.dumps(manifest, indent=1))
-    return {"views": total, "rendered": rendered, "kept": total - rendered, "out": out, "shards": n_shards,
-            "images_per_s": round(rendered / t_render, 2) if t_render > 0 else None, "device": str(device),
-            "noise": job.noise, "mode": job.mode}
+    a = shard.args
+    cfg = from_dict(RenderConfig, settings["render"], "render settings")
+    device = init_warp(ctx.device)
+    asset = read_object_usd(ctx.path(a["object"]))
+    if asset.name != a["object_id"]:
+        raise CordexError(ctx.path(a["object"]), f"holds object '{asset.name}', not '{a['object_id']}'")
+    renderer = Renderer([asset], device)
+    oseed = _object_seed(a["object_id"])
+    views = _views(cfg, asset, oseed, a["first_view"], a["first_view"] + a["views"])
+    t = time.perf_counter()
+    res = renderer.render(views, DepthNoise.preset(cfg.noise.value), seed=(cfg.seed * 1000003 + oseed + a["first_view"]) % (2 ** 31))
+    pts = renderer.sample_points(res, cfg.points, seed=(cfg.seed + oseed + a["first_view"]) % (2 ** 31), method=cfg.sampling.value)
+    wp.synchronize_device(renderer.device)
+    seconds = time.perf_counter() - t
+    n = a["views"]
+    atomic_savez(ctx.path(a["output"]), compressed=True,
+                 depth=res["depth"].numpy().astype(np.float32), depth_clean=res["depth_clean"].numpy().astype(np.float32),
+                 rgb=np.clip(res["rgb"].numpy() * 255 + 0.5, 0, 255).astype(np.uint8), mask=res["mask"].numpy().astype(np.uint8),
+                 normal=res["normal"].numpy().astype(np.float16), intrinsics=views.intrinsics.astype(np.float64),
+                 cam_pose=views.cam_pose.astype(np.float64), object_pose=np.array([i[0][1] for i in views.instances], np.float64),
+                 points=pts.astype(np.float32), view_index=np.arange(a["first_view"], a["first_view"] + n, dtype=np.int32),
+                 object_id=np.array([a["object_id"]] * n))
+    return {"object": a["object_id"], "views": n, "render_seconds": round(seconds, 4)}
 
 
-def _job_views(job: RenderJob, assets, v0: int, v1: int) -> ViewBatch:
-    """Views v0..v1 of the job; each depends only on (seed, view index)."""
+def _views(cfg: RenderConfig, asset, object_seed: int, v0: int, v1: int) -> ViewBatch:
+    """Views v0..v1 of one object (instance 0); each depends only on (seed, object, view index)."""
     parts = []
-    for v in range(v0, v1):
-        o, j = divmod(v, job.views_per_object)
-        rng = np.random.default_rng([job.seed, v])
-        if job.mode == "sphere":
-            r = 2.2 * float(np.linalg.norm(assets[o].vertices, axis=1).max()) / np.tan(np.deg2rad(job.fov_y_deg) / 2) / 2
-            eye = fibonacci_sphere(job.views_per_object)[j] * max(r, 0.15)
-            vb = ViewBatch(job.width, job.height, intrinsics_from_fov(job.width, job.height, job.fov_y_deg)[None],
-                           look_at(eye, np.zeros(3))[None], [[(o, np.array([0, 0, 0, 1.0, 0, 0, 0]))]])
+    for j in range(v0, v1):
+        rng = np.random.default_rng([cfg.seed, object_seed, j])
+        if cfg.mode == ViewMode.SPHERE:
+            r = 2.2 * float(np.linalg.norm(asset.vertices, axis=1).max()) / np.tan(np.deg2rad(cfg.fov_deg) / 2) / 2
+            eye = fibonacci_sphere(cfg.views)[j] * max(r, 0.15)
+            vb = ViewBatch(cfg.width, cfg.height, intrinsics_from_fov(cfg.width, cfg.height, cfg.fov_deg)[None],
+                           look_at(eye, np.zeros(3))[None], [[(0, np.array([0, 0, 0, 1.0, 0, 0, 0]))]])
             parts.append(_lit(vb, rng))
         else:
-            parts.append(cube_views([o], 1, rng, job.width, job.height, job.fov_y_deg))
-    return ViewBatch(job.width, job.height, np.concatenate([p.intrinsics for p in parts]), np.concatenate([p.cam_pose for p in parts]),
+            parts.append(cube_views([0], 1, rng, cfg.width, cfg.height, cfg.fov_deg))
+    return ViewBatch(cfg.width, cfg.height, np.concatenate([p.intrinsics for p in parts]), np.concatenate([p.cam_pose for p in parts]),
                      [p.instances[0] for p in parts], np.concatenate([p.light_dir for p in parts]),
                      np.concatenate([p.ambient for p in parts]), np.concatenate([p.background for p in parts]),
                      np.concatenate([p.background_noise for p in parts]))
 
 
-__all__ = ["DepthNoise", "Renderer", "RenderJob", "ViewBatch", "cube_views", "fibonacci_sphere", "intrinsics_from_fov",
-           "look_at", "project", "render_dataset", "sphere_views"]
+def write_dataset_manifest(folder: str, cfg: RenderConfig, job, objects: list[dict], root: str | None = None):
+    """``folder/manifest.json``: the index of a finished render dataset (format in :func:`render_dataset`);
+    the job's paths are relative to ``root`` (default: ``folder``), objects' ``path`` absolute."""
+    from .config import to_dict
+    from .npz_io import write_json_atomic
+
+    root = root or folder
+    rel = lambda p: os.path.relpath(os.path.join(root, p), folder)  # noqa: E731
+    write_json_atomic(os.path.join(folder, "manifest.json"), {
+        "format": DATASET_FORMAT, "version": DATASET_VERSION, "render": to_dict(cfg),
+        "objects": [{"id": o["id"], "path": rel(o["object"])} for o in objects],
+        "shards": [{"file": rel(s.args["output"]), "object_id": s.args["object_id"], "first_view": s.args["first_view"],
+                    "views": s.args["views"]} for s in job.shards]})
+
+
+def render_dataset(objects: list[str], out: str, config: RenderConfig | None = None, device=None, progress=None,
+                   executor=None, restart: bool = False) -> dict:
+    """Render ``config.views`` views of every object (USD paths) into the dataset folder ``out``.
+
+    Layout: ``out/manifest.json`` (format "cordex-renders", version 2: the render settings, the
+    objects by id with their paths, and every shard: file, object id, first view, views) and
+    ``out/<object id>/views_NNNNN.npz`` with, for V views of that object: ``depth`` (V, H, W)
+    float32 metres (noisy if noise is on), ``depth_clean``, ``rgb`` (V, H, W, 3) uint8, ``mask``
+    (V, H, W) uint8 (0 background, 1 object, 2 functional, 3 avoid), ``normal`` (V, H, W, 3) float16
+    camera frame, ``intrinsics`` (V, 4), ``cam_pose`` (V, 7) camera-to-world (pos + wxyz),
+    ``object_pose`` (V, 7) object-to-world, ``points`` (V, P, 3) float32 camera-frame samples of the
+    object pixels (NaN where missing), ``view_index`` (V,) and ``object_id`` (V,) str.
+    The job's record (``out/job.json``) keeps every shard with its hashes; a killed run resumes
+    where it stopped, a run with other settings is refused unless ``restart``. Read it with
+    :class:`RenderDataset` (NumPy) or :class:`cordex_warp.training.data.RenderViews` (torch).
+    """
+    from .jobs import Ledger, run_stage
+    from .scenes.object_usd import read_object_usd
+    from .warp_setup import init_warp
+
+    cfg = config or RenderConfig()
+    if os.path.isfile(out):
+        raise CordexError(out, "is a file; a render dataset is a folder")
+    for p in objects:
+        if not os.path.isfile(p):
+            raise CordexError(p, "no such file")
+    device = init_warp(device)
+    ids = [read_object_usd(p).name for p in objects]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise CordexError("--object", f"object '{dup[0]}' is given twice")
+    led = Ledger.read(out, "job.json", "cordex-render-job", 1, "render job")
+    with led.lock():
+        if restart:
+            led.forget("render")
+        objs = [{"id": i, "object": os.path.relpath(os.path.abspath(p), led.root)} for i, p in zip(ids, objects)]
+        job = render_job(cfg, objs)
+        res = run_stage(led, job, executor, device, progress, redo_hint="rerun with --restart, or pick another --out")
+        write_dataset_manifest(led.root, cfg, job, objs)
+    rendered = res.items_run
+    secs = sum(res.summaries[k].get("render_seconds", 0.0) for k in res.ran_keys)
+    return {"views": int(sum(s.size for s in job.shards)), "rendered": rendered, "kept": int(sum(s.size for s in job.shards)) - rendered,
+            "out": out, "shards": len(job.shards), "images_per_s": round(rendered / secs, 2) if secs > 0 else None,
+            "device": str(device), "noise": cfg.noise.value, "mode": cfg.mode.value}
+
+
+class RenderDataset:
+    """A render dataset read with NumPy: ``len`` views, ``view(i)`` one view's arrays, ``shard(k)`` a
+    shard's; ``object_ids`` and ``views_of(id)``. ``path`` is a dataset folder or a run directory."""
+
+    def __init__(self, path: str):
+        folder = path
+        if os.path.isfile(os.path.join(path, "run.json")):
+            folder = os.path.join(path, "renders")
+        man = os.path.join(folder, "manifest.json")
+        if not os.path.isfile(man):
+            raise CordexError(path, "no render dataset here (manifest.json missing: render it first)")
+        from .jobs import read_manifest
+
+        d = read_manifest(man, DATASET_FORMAT, DATASET_VERSION, "render dataset")
+        if int(d.get("version", 0)) < 2:
+            raise CordexError(man, "a version 1 render dataset (shards by list order): render it again")
+        self.folder, self.meta = folder, d
+        self.shards = d.get("shards", [])
+        self.offsets = np.cumsum([0] + [s["views"] for s in self.shards])
+        self._cache = (None, None)
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    @property
+    def object_ids(self) -> list[str]:
+        return [o["id"] for o in self.meta["objects"]]
+
+    def views_of(self, object_id: str) -> np.ndarray:
+        return np.concatenate([np.arange(self.offsets[k], self.offsets[k + 1]) for k, s in enumerate(self.shards)
+                               if s["object_id"] == object_id] or [np.zeros(0, np.int64)])
+
+    def shard(self, k: int) -> dict:
+        if self._cache[0] != k:
+            path = os.path.join(self.folder, self.shards[k]["file"])
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    self._cache = (k, {name: z[name] for name in z.files})
+            except (OSError, ValueError, EOFError) as e:
+                raise CordexError(path, f"not a readable render shard ({e})") from None
+        return self._cache[1]
+
+    def view(self, i: int) -> dict:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        k = int(np.searchsorted(self.offsets, i, side="right") - 1)
+        z = self.shard(k)
+        j = i - int(self.offsets[k])
+        out = {name: v[j] for name, v in z.items()}
+        out["object_id"] = str(out["object_id"])
+        return out
+
+
+__all__ = ["DepthNoise", "Renderer", "RenderConfig", "RenderDataset", "ViewBatch", "ViewMode", "NoiseModel", "Sampling",
+           "cube_views", "fibonacci_sphere", "intrinsics_from_fov", "look_at", "project", "render_dataset", "render_job",
+           "sphere_views"]

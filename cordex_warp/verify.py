@@ -41,15 +41,17 @@ relative to the recording); ``cordex view`` plays them back.
 
 from __future__ import annotations
 
-import hashlib
+import dataclasses
 import json
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import warp as wp
 
+from .config import Choice, setting, to_dict, validate
 from .errors import CordexError
 from .geometry import object_mesh, surface_samples
 from .npz_io import atomic_savez, load_npz_with_meta
@@ -61,68 +63,87 @@ RESULT_ARRAYS = ("grasp_index", "success", "stable", "functional", "avoid_contac
                  "penetration", "finger_distance", "avoid_distance", "failure")
 
 
-@dataclass
-class VerifyConfig:
-    """The verification protocol; every field is written into each results file."""
+class VerifyMode(Choice):
+    SEQUENCE = "sequence"  # one world per grasp, the pushes in turn
+    PARALLEL = "parallel"  # one world per grasp and direction
 
-    mode: str = "sequence"  # "sequence": one world per grasp; "parallel": one per grasp and direction
-    backend: str = "warp"  # "warp": MuJoCo Warp + Newton contacts; "mujoco_cpu": MuJoCo C, its own contacts (1 world)
-    directions: tuple = ("+x", "+y", "+z", "-x", "-y", "-z")
-    dt: float = 0.01  # s per step
-    substeps: int = 2
-    close_steps: int = 100
-    push_steps: int = 100
-    open_fraction: float = 0.25  # start this far from the grasp towards the open pose
-    squeeze_fraction: float = 0.15  # drive target this far past the grasp, away from the open pose
-    force_scale: float = 0.5  # push force in N per kg of object mass
-    max_displacement: float = 0.02  # m
-    max_rotation_deg: float | None = None  # None: rotation is reported, not judged
-    # m; None: reported, not judged (as D(R,O)). A hand that starts deeper than 3 mm (about 40 % of
-    # the thinnest fingertip's radius) passes through the object rather than touching it: such
-    # starts trap the object in the simulation (opened hands then "hold" it; benchmarks/NOTES_verify.md)
-    max_penetration: float | None = 0.003
-    functional_epsilon: float = 0.001  # m
-    avoid_margin: float = 0.001  # m
-    ke: float = 1000.0  # joint drive stiffness, N m / rad
-    kd: float = 200.0  # joint drive damping, N m s / rad
-    armature: float = 0.01  # kg m^2 added to every hand joint (keeps stiff drives stable)
-    effort_limit: float | None = None  # N m, the most a joint drive can exert; None: unlimited (as D(R,O))
-    friction: float = 3.0
-    contact_ke: float = 2500.0  # N/m, shape contact stiffness (MuJoCo solref via Newton's conversion)
-    contact_kd: float = 100.0  # N s/m, shape contact damping
-    contact_gap: float = 0.0  # m, contacts are detected this far before touching
-    solver_iterations: int = 20
-    ls_iterations: int = 10
-    cone: str = "elliptic"
-    impratio: float = 20.0  # MuJoCo frictional-to-normal impedance ratio: higher is stiffer friction, less slip (1 slips grasps)
-    integrator: str = "implicitfast"
-    contacts_per_world: int = 128
-    region_samples: int = 1024  # surface samples per region for the proximity checks
-    seed: int = 0
+
+class Backend(Choice):
+    WARP = "warp"  # MuJoCo Warp + Newton's collision pipeline, batched
+    MUJOCO_CPU = "mujoco_cpu"  # MuJoCo C with its own contacts, one world
+
+
+class Direction(Choice):
+    PX, PY, PZ, NX, NY, NZ = "+x", "+y", "+z", "-x", "-y", "-z"
+
+
+class Cone(Choice):
+    ELLIPTIC = "elliptic"
+    PYRAMIDAL = "pyramidal"
+
+
+class Integrator(Choice):
+    IMPLICITFAST = "implicitfast"
+    IMPLICIT = "implicit"
+    EULER = "euler"
+
+
+@dataclass(kw_only=True)
+class VerifyConfig:
+    """The verification protocol (``--set verify.KEY=VALUE``); every field is written into each results file."""
+
+    SECTION: ClassVar[str] = "verify"
+    mode: VerifyMode = setting(VerifyMode.SEQUENCE, choices=VerifyMode,
+                               help="sequence: one world per grasp, pushes in turn; parallel: one world per grasp and direction")
+    backend: Backend = setting(Backend.WARP, choices=Backend, cli=False,
+                               help="warp: MuJoCo Warp + Newton contacts; mujoco_cpu: MuJoCo C, its own contacts (1 world)")
+    directions: tuple = setting(("+x", "+y", "+z", "-x", "-y", "-z"), items=Direction, cli=False,
+                                help="push directions in the object's frame, in order")
+    dt: float = setting(0.01, min=0, min_exclusive=True, cli=False, help="s per step")
+    substeps: int = setting(2, min=1, cli=False, help="solver substeps per step")
+    close_steps: int = setting(100, min=1, help="steps to close the hand")
+    push_steps: int = setting(100, min=1, help="steps per push direction")
+    open_fraction: float = setting(0.25, min=0, max=1, cli=False, help="start this far from the grasp towards the open pose")
+    squeeze_fraction: float = setting(0.15, min=0, max=1, cli=False, help="drive target this far past the grasp, away from the open pose")
+    force_scale: float = setting(0.5, min=0, help="push force in N per kg of object mass")
+    max_displacement: float = setting(0.02, min=0, min_exclusive=True, help="stability threshold, m")
+    max_rotation_deg: float | None = setting(None, min=0, option="--max-rotation",
+                                             help="optional rotation threshold, degrees (none: reported, not judged)")
+    # A hand that starts deeper than 3 mm (about 40 % of the thinnest fingertip's radius) passes through
+    # the object rather than touching it: such starts trap the object in the simulation (opened hands
+    # then "hold" it; benchmarks/NOTES_verify.md)
+    max_penetration: float | None = setting(0.003, help="initial-penetration threshold, m, both ways (none or a negative "
+                                            "value: reported, not judged, as D(R,O))")
+    functional_epsilon: float = setting(0.001, min=0, min_exclusive=True, option="--epsilon", help="functional tolerance, m")
+    avoid_margin: float = setting(0.001, min=0, cli=False, help="m: a hand this close to an avoidance region touches it")
+    ke: float = setting(1000.0, min=0, min_exclusive=True, cli=False, help="joint drive stiffness, N m / rad")
+    kd: float = setting(200.0, min=0, cli=False, help="joint drive damping, N m s / rad")
+    armature: float = setting(0.01, min=0, cli=False, help="kg m^2 added to every hand joint (keeps stiff drives stable)")
+    effort_limit: float | None = setting(None, min=0, cli=False, help="N m, the most a joint drive exerts (none: unlimited, as D(R,O))")
+    friction: float = setting(3.0, min=0, cli=False, help="friction coefficient of every shape")
+    contact_ke: float = setting(2500.0, min=0, cli=False, help="N/m, shape contact stiffness")
+    contact_kd: float = setting(100.0, min=0, cli=False, help="N s/m, shape contact damping")
+    contact_gap: float = setting(0.0, min=0, cli=False, help="m, contacts are detected this far before touching")
+    solver_iterations: int = setting(20, min=1, cli=False, help="MuJoCo solver iterations")
+    ls_iterations: int = setting(10, min=1, cli=False, help="MuJoCo line-search iterations")
+    cone: Cone = setting(Cone.ELLIPTIC, choices=Cone, cli=False, help="friction cone")
+    impratio: float = setting(20.0, min=0, min_exclusive=True, cli=False,
+                              help="MuJoCo frictional-to-normal impedance ratio (1 lets held objects slip)")
+    integrator: Integrator = setting(Integrator.IMPLICITFAST, choices=Integrator, cli=False, help="MuJoCo integrator")
+    contacts_per_world: int = setting(128, min=1, cli=False, help="contact slots per world")
+    region_samples: int = setting(1024, min=1, cli=False, help="surface samples per region for the proximity checks")
+    seed: int = setting(0, min=0, help="random seed of the region samples")
+    batch: int | None = setting(None, min=1, help="grasps per batch (none: 4096 on a GPU, 8 on the CPU)")
 
     def __post_init__(self):
-        self.directions = tuple(self.directions)
-        where = "verification protocol"
-        if self.mode not in ("sequence", "parallel"):
-            raise CordexError(where, f"mode must be 'sequence' or 'parallel', got '{self.mode}'")
-        if self.backend not in ("warp", "mujoco_cpu"):
-            raise CordexError(where, f"backend must be 'warp' or 'mujoco_cpu', got '{self.backend}'")
-        bad = [d for d in self.directions if d not in DIRECTIONS]
-        if bad or not self.directions:
-            raise CordexError(where, f"directions must be among {list(DIRECTIONS)}, got {list(self.directions)}")
-        for k in ("dt", "max_displacement", "functional_epsilon", "ke"):
-            if not getattr(self, k) > 0:
-                raise CordexError(where, f"{k} must be > 0")
-        for k in ("substeps", "close_steps", "push_steps", "region_samples", "contacts_per_world", "solver_iterations"):
-            if int(getattr(self, k)) < 1:
-                raise CordexError(where, f"{k} must be >= 1")
-        if self.force_scale < 0 or self.open_fraction < 0 or self.kd < 0 or self.friction < 0:
-            raise CordexError(where, "force_scale, open_fraction, kd and friction must be >= 0")
+        validate(self)
+        if not self.directions:
+            raise CordexError("verify.directions", "needs at least one direction")
+        if self.max_penetration is not None and self.max_penetration < 0:
+            self.max_penetration = None
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["directions"] = list(self.directions)
-        return d
+        return to_dict(self)
 
 
 # ----------------------------------------------------------------------------------- model
@@ -217,7 +238,7 @@ class Verifier:
         if cpu and self.worlds != 1:
             raise CordexError("verify", "the mujoco_cpu backend simulates one world: use batches of one grasp")
         self.solver = newton.solvers.SolverMuJoCo(
-            m, use_mujoco_contacts=cpu, use_mujoco_cpu=cpu, solver="newton", integrator=cfg.integrator, cone=cfg.cone,
+            m, use_mujoco_contacts=cpu, use_mujoco_cpu=cpu, solver="newton", integrator=cfg.integrator.value, cone=cfg.cone.value,
             iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, impratio=cfg.impratio,
             nconmax=cfg.contacts_per_world,
             njmax=4 * cfg.contacts_per_world)
@@ -487,15 +508,52 @@ class Verifier:
 
 
 # ----------------------------------------------------------------------------------- job
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+# ----------------------------------------------------------------------------------- results
+@dataclasses.dataclass
+class VerifyResults:
+    """Verdicts of a grasp set (format in the module docstring), joined to it by the grasp file's SHA-256."""
+
+    meta: dict
+    arrays: dict
+
+    def __len__(self) -> int:
+        return len(self.arrays["success"])
+
+    def check_for(self, grasps_path: str, where: str):
+        """Refuse results that were not made from the grasp set ``grasps_path`` (by its SHA-256)."""
+        from .npz_io import sha256_file
+
+        want = self.meta.get("sha256")
+        if want and want != sha256_file(grasps_path):
+            raise CordexError(where, f"these results are of another grasp set than {grasps_path} (its SHA-256 differs)")
+        return self
+
+    def save(self, path: str):
+        atomic_savez(path, meta=np.array(json.dumps(self.meta)), **{k: self.arrays[k] for k in RESULT_ARRAYS})
+
+    @staticmethod
+    def load(path: str) -> "VerifyResults":
+        meta, arrays = load_npz_with_meta(path, RESULT_ARRAYS, FORMAT, VERSION, "verification results")
+        n = len(arrays["success"])
+        for k in RESULT_ARRAYS:
+            if len(arrays[k]) != n:
+                raise CordexError(path, f"array '{k}' has {len(arrays[k])} rows, expected {n}")
+        return VerifyResults(meta, arrays)
+
+    @staticmethod
+    def concat(parts: list["VerifyResults"], meta: dict) -> "VerifyResults":
+        res = {k: np.concatenate([p.arrays[k] for p in parts]) for k in RESULT_ARRAYS}
+        order = np.argsort(res["grasp_index"], kind="stable")
+        return VerifyResults(meta, {k: v[order] for k, v in res.items()})
+
+    def counts(self) -> dict:
+        a = self.arrays
+        return {"grasps": len(self), "stable": int(a["stable"].sum()), "functional": int(a["functional"].sum()),
+                "avoid_contact": int(a["avoid_contact"].sum()), "success": int(a["success"].sum())}
 
 
 def _resolve_hand(meta: dict, hand_arg: str | None, grasps_path: str):
+    """(hand model, built-in name or None, hand file or None) for a grasp set."""
     from .hands import BUILTIN, load_hand
 
     name = meta.get("hand")
@@ -503,12 +561,12 @@ def _resolve_hand(meta: dict, hand_arg: str | None, grasps_path: str):
         h = load_hand(hand_arg)
         if name and h.name != name:
             raise CordexError(grasps_path, f"grasps are for hand '{name}', not '{h.name}'")
-        return h, (None if hand_arg in BUILTIN else hand_arg)
+        return h, (hand_arg if hand_arg in BUILTIN else None), (None if hand_arg in BUILTIN else hand_arg)
     src = meta.get("hand_source", "builtin")
     if name in BUILTIN and src == "builtin":
-        return load_hand(name), None
+        return load_hand(name), name, None
     if src and os.path.exists(src):
-        return load_hand(src), (src if src.endswith((".usd", ".usda", ".usdc")) else None)
+        return load_hand(src), None, src
     raise CordexError(grasps_path, f"hand '{name}' is not built in and its source '{src}' is missing; pass --hand")
 
 
@@ -525,143 +583,188 @@ def default_batch(device) -> int:
     return 4096 if wp.get_device(device).is_cuda else 8
 
 
-def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None, device=None, batch: int | None = None,
-                     hand: str | None = None, record: list[int] | None = None, restart: bool = False,
-                     progress=None) -> dict:
-    """Verify every grasp of a grasp set into the results file ``out`` (.npz), resumably.
+def results_meta(cfg: VerifyConfig, hand, gs, grasps_path: str, out: str, sha: str, designated: dict) -> dict:
+    """The meta of a results file ``out`` of grasp set ``grasps_path`` (path written relative to ``out``)."""
+    return {"format": FORMAT, "version": VERSION, "protocol": cfg.to_dict(), "directions": list(cfg.directions),
+            "hand": hand.name, "fingers": list(hand.fingers),
+            "grasps": os.path.relpath(os.path.abspath(grasps_path), os.path.dirname(os.path.abspath(out))), "sha256": sha,
+            "objects": [{"id": o["id"], "name": o.get("name"), "sha256": o.get("sha256"),
+                         "designated_fingers": designated.get(o["id"])} for o in gs.meta["objects"]]}
 
-    Finished batches are kept in ``<out>.parts/`` (each written atomically) until every batch is
-    done; a killed run picks up there; the results file appears, whole, at the end.
-    """
-    from .grasps import load_grasps
-    from .hands import export_hand
-    from .hands.formats import write_text_atomic
+
+def check_grasp_objects(gs, grasps_path: str, object_ids=None) -> dict:
+    """Object files of a grasp set: {object id: path}, each existing and, where the grasp set
+    recorded it, with the same SHA-256 and object name (so that grasps are verified against the
+    object they were made for)."""
+    from .npz_io import sha256_file
+    from .scenes.object_usd import read_object_usd
+
+    out = {}
+    for o in gs.meta["objects"]:
+        if object_ids is not None and o["id"] not in object_ids:
+            continue
+        p = o.get("path")
+        if not p or not os.path.isfile(p):
+            raise CordexError(grasps_path, f"object file of object '{o['id']}' ('{p}') is missing")
+        if o.get("sha256") and sha256_file(p) != o["sha256"]:
+            raise CordexError(p, f"changed since the grasps of '{o['id']}' in {grasps_path} were made (its SHA-256 differs)")
+        if not o.get("sha256"):
+            name = read_object_usd(p).name
+            if name != o.get("name", name):
+                raise CordexError(grasps_path, f"object '{o.get('name')}' points to {p}, which holds '{name}'")
+        out[o["id"]] = p
+    return out
+
+
+def verify_shard(ctx, shard, settings) -> dict:
+    """Shard function of the Verify stage: grasps ``indices`` of one object of a grasp set.
+
+    ``args``: ``grasps``, ``object``, ``hand_usd`` (relative paths), ``hand`` (built-in name) or
+    ``hand_file``, ``object_id``, ``indices``, ``batch``, ``record`` (grasp indices to record),
+    ``output`` (a results file of these grasps) and ``recordings`` (their relative paths)."""
+    from .config import from_dict
+    from .grasps import GraspSet
+    from .hands import load_hand
+    from .npz_io import sha256_file
     from .scenes.object_usd import read_object_usd
     from .warp_setup import init_warp
 
-    device = init_warp(device)
+    a = shard.args
+    cfg = from_dict(VerifyConfig, settings["verify"], "verify settings")
+    device = init_warp(ctx.device)
+    gpath = ctx.path(a["grasps"])
+    gs = GraspSet.load(gpath)
+    hand = load_hand(a["hand"]) if a.get("hand") else load_hand(ctx.path(a["hand_file"]))
+    asset = read_object_usd(ctx.path(a["object"]))
+    idx = np.asarray(a["indices"], np.int64)
+    batch = int(a["batch"])
+    arr = gs.arrays
+    v = Verifier(hand, ctx.path(a["hand_usd"]), ctx.path(a["object"]), asset, min(batch, len(idx)), cfg, device)
+    parts, t_sim = [], 0.0
+    rec = set(a.get("record") or [])
+    for c in range(0, len(idx), batch):
+        ii = idx[c:c + batch]
+        want = [j for j, gi in enumerate(ii.tolist()) if gi in rec]
+        t = time.perf_counter()
+        res = v.run(arr["root_pos"][ii], arr["root_quat"][ii], arr["q"][ii], record=want)
+        t_sim += time.perf_counter() - t
+        for j, recd in res.pop("recordings", {}).items():
+            gi = int(ii[j])
+            path = ctx.path(a["recordings"][str(gi)])
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            atomic_savez(path, hand=np.array(hand.name), grasp_index=np.array(gi),
+                         object=np.array(os.path.relpath(ctx.path(a["object"]), os.path.dirname(path))), **recd)
+        parts.append(VerifyResults({}, {"grasp_index": ii, **res}))
+    out = ctx.path(a["output"])
+    meta = results_meta(cfg, hand, gs.select(idx), gpath, out, sha256_file(gpath),
+                        {a["object_id"]: list(asset.designated_fingers)})
+    res = VerifyResults.concat(parts, meta)
+    res.save(out)
+    return {**res.counts(), "object": a["object_id"], "simulate_seconds": round(t_sim, 4),
+            "ejected": int(np.sum(np.nanmax(res.arrays["displacement"], axis=1) > 1.0))}
+
+
+def verify_job(cfg: VerifyConfig, shards: list) -> "StageJob":  # noqa: F821
+    from .jobs import StageJob
+
+    return StageJob(name="verify", settings={"verify": cfg.to_dict()}, shards=tuple(shards), fn=verify_shard, unit="grasps")
+
+
+def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None, device=None, batch: int | None = None,
+                     hand: str | None = None, record: list[int] | None = None, restart: bool = False,
+                     progress=None, executor=None) -> dict:
+    """Verify every grasp of a grasp set into the results file ``out`` (.npz), resumably.
+
+    Finished batches (one object each) are kept in ``<out>.parts/`` (each written atomically and
+    recorded with the hashes of the grasp set, hand and object it was made from) until every
+    batch is done; a killed run picks up there; a run with other settings is refused unless
+    ``restart``; the results file appears, whole, at the end."""
+    import dataclasses as dc
+    import shutil
+
+    from .grasps import GraspSet
+    from .hands import export_hand
+    from .jobs import Ledger, Shard, run_stage
+    from .npz_io import sha256_file
+    from .scenes.object_usd import read_object_usd
+    from .warp_setup import init_warp
+
     cfg = cfg or VerifyConfig()
+    if batch is not None:
+        cfg = dc.replace(cfg, batch=int(batch))
     if not out.endswith(".npz"):
         raise CordexError(out, "results are .npz files")
-    meta, arr = load_grasps(grasps_path)
-    h, hand_usd = _resolve_hand(meta, hand, grasps_path)
+    if os.path.isdir(out):
+        raise CordexError(out, "is a folder; results are a file")
+    device = init_warp(device)
+    gs = GraspSet.load(grasps_path)
+    h, builtin, hand_file = _resolve_hand(gs.meta, hand, grasps_path)
+    arr = gs.arrays
     if arr["q"].shape[1] != h.dof:
         raise CordexError(grasps_path, f"grasps have {arr['q'].shape[1]} joints, hand '{h.name}' has {h.dof}")
-    if meta.get("actuated") and list(meta["actuated"]) != list(h.actuated):
-        raise CordexError(grasps_path, f"joint names {meta['actuated']} do not match hand '{h.name}' {list(h.actuated)}")
-    n = len(arr["q"])
+    if gs.meta.get("actuated") and list(gs.meta["actuated"]) != list(h.actuated):
+        raise CordexError(grasps_path, f"joint names {gs.meta['actuated']} do not match hand '{h.name}' {list(h.actuated)}")
+    n = len(gs)
     if n == 0:
         raise CordexError(grasps_path, "holds no grasps")
-    norms = np.linalg.norm(arr["root_quat"], axis=1)
-    if np.any(norms < 1e-6):
-        raise CordexError(grasps_path, f"grasp {int(np.argmin(norms))} has a zero root quaternion")
-    objects = meta.get("objects", [])
     oi = arr["object_index"].astype(np.int64)
-    if oi.min() < 0 or oi.max() >= len(objects):
-        raise CordexError(grasps_path, f"object_index out of range for {len(objects)} objects")
-    assets = {}
+    objects = gs.meta["objects"]
+    paths = check_grasp_objects(gs, grasps_path, {objects[o]["id"] for o in np.unique(oi)})
     for o in np.unique(oi):
-        p = objects[o].get("path")
-        if not p or not os.path.exists(p):
-            raise CordexError(grasps_path, f"object file of object {o} ('{p}') is missing")
-        assets[int(o)] = read_object_usd(p)
-    batch = int(batch or default_batch(device))
-    if batch < 1:
-        raise CordexError(f"--batch {batch}", "must be >= 1")
+        if read_object_usd(paths[objects[o]["id"]]).mass <= 0:
+            raise CordexError(paths[objects[o]["id"]], "object has no mass")
+    bsize = int(cfg.batch or default_batch(device))
     rec = sorted(set(int(i) for i in (record or [])))
     if rec and (rec[0] < 0 or rec[-1] >= n):
-        raise CordexError(f"--record {rec}", f"out of range: the grasp set holds {n} grasps")
-
+        raise CordexError(f"--record {','.join(map(str, rec))}", f"out of range: the grasp set holds {n} grasps")
     parts = out + ".parts"
-    job = {"format": FORMAT, "version": VERSION, "grasps": os.path.abspath(grasps_path), "sha256": _sha256(grasps_path),
-           "hand": h.name, "protocol": cfg.to_dict(), "batch": batch}
-    job_path = os.path.join(parts, "job.json")
-    if os.path.exists(job_path) and not restart:
-        try:
-            old = json.load(open(job_path))
-        except (json.JSONDecodeError, OSError):
-            raise CordexError(job_path, "corrupt job file; rerun with --restart") from None
-        if old != job:
-            raise CordexError(out, "a run with other grasps or settings is in progress there; rerun with --restart or "
-                                   "pick another --out")
-    elif restart and os.path.isdir(parts):
-        for f in os.listdir(parts):
-            os.remove(os.path.join(parts, f))
-    os.makedirs(parts, exist_ok=True)
-    write_text_atomic(job_path, json.dumps(job, indent=1))
-    if hand_usd is None:
-        hand_usd = os.path.join(parts, f"{h.name}.usda")
-        if not os.path.exists(hand_usd):
-            export_hand(h, "usd", hand_usd)
-
-    batches = _batches(oi, batch)
-    v, v_key = None, None  # one model alive at a time
-    t_sim, simulated, reused = 0.0, 0, 0
+    led = Ledger.read(parts, "job.json", "cordex-verify-job", 1, "verification job")
     rec_dir = os.path.splitext(out)[0] + ".recordings"
-    for b, (o, idx) in enumerate(batches):
-        part = os.path.join(parts, f"batch_{b:05d}.npz")
-        want_rec = [i for i in rec if i in set(idx.tolist())]
-        if os.path.exists(part) and all(os.path.exists(os.path.join(rec_dir, f"grasp_{i:05d}.npz")) for i in want_rec):
-            try:
-                with np.load(part) as z:
-                    ok = z["grasp_index"].tolist() == idx.tolist()
-            except Exception:
-                ok = False
-            if ok:
-                reused += len(idx)
-                if progress:
-                    progress(b + 1, len(batches), simulated + reused, n, None)
-                continue
-        size = min(batch, int(np.sum(oi == o)))
-        key = (o, size)
-        if key != v_key:
-            v, v_key = Verifier(h, hand_usd, objects[o]["path"], assets[o], size, cfg, device), key
-        t = time.perf_counter()
-        res = v.run(arr["root_pos"][idx], arr["root_quat"][idx], arr["q"][idx],
-                    record=[int(np.nonzero(idx == i)[0][0]) for i in want_rec])
-        dt = time.perf_counter() - t
-        t_sim += dt
-        simulated += len(idx)
-        for j, recd in res.pop("recordings", {}).items():
-            gi = int(idx[j])
-            path = os.path.join(rec_dir, f"grasp_{gi:05d}.npz")
-            os.makedirs(rec_dir, exist_ok=True)
-            atomic_savez(path, hand=np.array(h.name), grasp_index=np.array(gi),
-                         object=np.array(os.path.relpath(objects[o]["path"], rec_dir)), **recd)
-        atomic_savez(part, grasp_index=idx.astype(np.int64), **res)
-        if progress:
-            progress(b + 1, len(batches), simulated + reused, n, len(idx) / max(dt, 1e-9))
-
-    merged = {k: [] for k in RESULT_ARRAYS}
-    for b in range(len(batches)):
-        with np.load(os.path.join(parts, f"batch_{b:05d}.npz")) as z:
-            for k in RESULT_ARRAYS:
-                merged[k].append(z[k])
-    res = {k: np.concatenate(v) for k, v in merged.items()}
-    order = np.argsort(res["grasp_index"], kind="stable")
-    res = {k: v[order] for k, v in res.items()}
-    if not np.array_equal(res["grasp_index"], np.arange(n)):
-        raise CordexError(parts, "finished batches do not cover the grasp set; rerun with --restart")
-    rmeta = {"format": FORMAT, "version": VERSION, "protocol": cfg.to_dict(), "directions": list(cfg.directions),
-             "hand": h.name, "fingers": list(h.fingers), "grasps": os.path.relpath(os.path.abspath(grasps_path),
-                                                                                  os.path.dirname(os.path.abspath(out))),
-             "sha256": job["sha256"], "objects": [{"name": ob.get("name"), "designated_fingers":
-                                                   list(assets[i].designated_fingers) if i in assets else None}
-                                                  for i, ob in enumerate(objects)]}
-    atomic_savez(out, meta=np.array(json.dumps(rmeta)), **res)
-    for f in os.listdir(parts):
-        os.remove(os.path.join(parts, f))
-    os.rmdir(parts)
-    return {"grasps": n, "stable": int(res["stable"].sum()), "functional": int(res["functional"].sum()),
-            "avoid_contact": int(res["avoid_contact"].sum()), "success": int(res["success"].sum()), "out": out,
-            "simulated": simulated, "resumed": reused, "batches": len(batches), "device": str(device),
-            "grasps_per_s": round(simulated / t_sim, 2) if t_sim > 0 else None,
+    t0 = time.perf_counter()
+    with led.lock():
+        if restart:
+            led.forget("verify")
+        hand_usd = hand_file if hand_file and hand_file.endswith((".usd", ".usda", ".usdc")) else None
+        if hand_usd is None:
+            hand_usd = os.path.join(parts, f"{h.name}.usda")
+            if not os.path.exists(hand_usd):
+                export_hand(h, "usd", hand_usd)
+        rel = lambda p: os.path.relpath(os.path.abspath(p), led.root)  # noqa: E731
+        shards = []
+        for b, (o, idx) in enumerate(_batches(oi, bsize)):
+            oid = objects[o]["id"]
+            want = [i for i in rec if i in set(idx.tolist())]
+            recs = {str(i): rel(os.path.join(rec_dir, f"grasp_{i:05d}.npz")) for i in want}
+            args = {"grasps": rel(grasps_path), "object": rel(paths[oid]), "hand_usd": rel(hand_usd), "hand": builtin,
+                    "hand_file": rel(hand_file) if hand_file else None, "object_id": oid, "indices": idx.tolist(),
+                    "batch": bsize, "record": want, "recordings": recs, "output": os.path.join("shards", f"batch_{b:05d}.npz")}
+            inputs = [args["grasps"], args["object"], args["hand_usd"]] + ([args["hand_file"]] if hand_file else [])
+            shards.append(Shard(key=f"{b:05d}", args=args, inputs=tuple(dict.fromkeys(inputs)),
+                                outputs=(args["output"], *recs.values()), size=len(idx), gpu=True))
+        job = verify_job(cfg, shards)
+        res = run_stage(led, job, executor, device, progress, redo_hint="rerun with --restart or pick another --out")
+        merged = VerifyResults.concat([VerifyResults.load(os.path.join(parts, s.outputs[0])) for s in shards],
+                                      results_meta(cfg, h, gs, grasps_path, out, sha256_file(grasps_path),
+                                                   {o["id"]: list(read_object_usd(paths[o["id"]]).designated_fingers)
+                                                    for o in objects if o["id"] in paths}))
+        if not np.array_equal(merged.arrays["grasp_index"], np.arange(n)):
+            raise CordexError(parts, "finished batches do not cover the grasp set; rerun with --restart")
+        merged.save(out)
+    shutil.rmtree(parts, ignore_errors=True)
+    simulated = res.items_run
+    sim = sum(res.summaries[k].get("simulate_seconds", 0.0) for k in res.ran_keys)
+    ejected = int(np.sum(np.nanmax(merged.arrays["displacement"], axis=1) > 1.0))
+    return {**merged.counts(), "out": out, "simulated": simulated, "resumed": n - simulated, "batches": len(shards),
+            "device": str(device), "grasps_per_s": round(simulated / sim, 2) if sim > 0 else None,
+            "seconds": round(time.perf_counter() - t0, 3), "simulate_seconds": round(sim, 3), "ejected": ejected,
             "recordings": [os.path.join(rec_dir, f"grasp_{i:05d}.npz") for i in rec]}
 
 
 def load_results(path: str) -> tuple[dict, dict]:
     """(meta, arrays) of a verification results file."""
-    return load_npz_with_meta(path, RESULT_ARRAYS, FORMAT, VERSION, "verification results")
+    r = VerifyResults.load(path)
+    return r.meta, r.arrays
 
 
-__all__ = ["VerifyConfig", "Verifier", "verify_grasp_set", "load_results", "DIRECTIONS"]
+__all__ = ["VerifyConfig", "VerifyMode", "Backend", "Direction", "Verifier", "VerifyResults", "verify_grasp_set",
+           "verify_job", "verify_shard", "load_results", "DIRECTIONS"]

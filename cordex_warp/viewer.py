@@ -127,9 +127,31 @@ class SceneView:
         from meshcat.path import Path
 
         p = Path(tuple(x for x in self._full(path).split("/") if x))
-        self.commands.append(mc.SetObject(geometry, material if material is not None else g.MeshLambertMaterial(), p).lower())
+        cmd = mc.SetObject(geometry, material if material is not None else g.MeshLambertMaterial(), p).lower()
+        self.commands.append(self._stable_uuids(cmd))
         if matrix is not None:
             self.commands.append(mc.SetTransform(matrix, p).lower())
+
+    def _stable_uuids(self, obj):
+        """meshcat names geometries and materials by time-based UUIDs; renumber them in order of first
+        use (shared ones stay shared), so the same view gives the same page."""
+        import uuid
+
+        if not hasattr(self, "_uuids"):
+            self._uuids = {}
+        if isinstance(obj, dict):
+            return {k: self._stable_uuids(v) for k, v in obj.items()}
+        if isinstance(obj, list):
+            return [self._stable_uuids(v) for v in obj]
+        if isinstance(obj, str) and len(obj) == 36 and obj.count("-") == 4:
+            try:
+                uuid.UUID(obj)
+            except ValueError:
+                return obj
+            if obj not in self._uuids:
+                self._uuids[obj] = str(uuid.uuid5(uuid.NAMESPACE_URL, f"cordex-view/{len(self._uuids)}"))
+            return self._uuids[obj]
+        return obj
 
     def begin_group(self, label: str, radius: float | None = None, center=None) -> int:
         """Start group ``k`` (returned): later add_* commands land under ``/groups/<k>/``, until
@@ -491,28 +513,36 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
         else:
             view.add_object(read_object_usd(target))
     if grasps is not None:
-        from .grasps import load_grasps
+        from .grasps import GraspSet
 
-        meta, arr = load_grasps(grasps)
-        h = load_hand(hand or meta["hand"])
+        gs = GraspSet.load(grasps)
+        arr = gs.arrays
+        h = load_hand(hand or gs.hand)
         if h.dof != arr["q"].shape[1]:
             raise CordexError(grasps, f"grasps have {arr['q'].shape[1]} joints, hand '{h.name}' has {h.dof}")
-        sel = np.arange(len(arr["q"])) if indices is None else np.asarray(indices)
-        if sel.size and (sel.min() < 0 or sel.max() >= len(arr["q"])):
-            raise CordexError(f"--index {sel.tolist()}", f"out of range: the grasp set holds {len(arr['q'])} grasps")
-        if target is None:
-            objs = sorted(set(int(arr["object_index"][i]) for i in sel))
-            for o in objs:
-                view.add_object(read_object_usd(meta["objects"][o]["path"]), f"object_{o}")
-        ok = None
+        sel = np.arange(len(gs)) if indices is None else np.asarray(indices)
+        if sel.size and (sel.min() < 0 or sel.max() >= len(gs)):
+            raise CordexError(f"--index {sel.tolist()}", f"out of range: the grasp set holds {len(gs)} grasps")
+        ok = fail = None
         if results is not None:
-            res = _load_npz(results, "verification results")
-            if "success" not in res:
-                raise CordexError(results, "verification results need a 'success' array")
-            ok = np.asarray(res["success"], bool)
-            if len(ok) != len(arr["q"]):
-                raise CordexError(results, f"has {len(ok)} results for {len(arr['q'])} grasps")
-        view.add_grasps(h, arr["root_pos"][sel], arr["root_quat"][sel], arr["q"][sel], None if ok is None else ok[sel])
+            from .verify import VerifyResults
+
+            res = VerifyResults.load(results).check_for(grasps, results)
+            if len(res) != len(gs):
+                raise CordexError(results, f"has {len(res)} results for {len(gs)} grasps")
+            ok, fail = res.arrays["success"].astype(bool), res.arrays["failure"]
+        if target is None:  # one group per object: its grasps, one at a time
+            for o in sorted(set(int(arr["object_index"][i]) for i in sel)):
+                mine = sel[arr["object_index"][sel] == o]
+                entry = gs.meta["objects"][o]
+                view.begin_group(entry["id"])
+                view.add_object(read_object_usd(entry["path"]), f"object_{o}")
+                labels = [f"grasp {i}" + ("" if ok is None else (": verified" if ok[i] else f": {fail[i] or 'failed'}")) for i in mine]
+                view.add_grasps(h, arr["root_pos"][mine], arr["root_quat"][mine], arr["q"][mine],
+                                None if ok is None else ok[mine], labels=labels)
+            view.end_group()
+        else:
+            view.add_grasps(h, arr["root_pos"][sel], arr["root_quat"][sel], arr["q"][sel], None if ok is None else ok[sel])
     if contacts is not None:
         from .contacts import ContactSet
 

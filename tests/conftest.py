@@ -6,6 +6,25 @@ import pytest
 import cordex_warp  # noqa: F401  (registers Newton's USD schemas first)
 
 
+def pytest_addoption(parser):
+    parser.addoption("--device", default="cpu",
+                     help="Warp device the tests run their kernels on (cpu, cuda:0); the same tests run on a GPU")
+
+
+@pytest.fixture(scope="session")
+def device(request) -> str:
+    """The Warp device under test (``pytest --device cuda:0``)."""
+    from cordex_warp.warp_setup import init_warp
+
+    return init_warp(request.config.getoption("--device"))
+
+
+@pytest.fixture(scope="session")
+def on_cpu(device) -> bool:
+    """Byte-for-byte reproducibility is promised on the CPU (GPU atomics may reorder sums)."""
+    return device == "cpu"
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _quiet_warp():
     from cordex_warp.warp_setup import init_warp
@@ -42,5 +61,11 @@ def random_grasps(hand, n, rng, spread=0.3):
 
 
 @pytest.fixture
-def rng():
-    return np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+def rng(request):
+    """A generator seeded from the test's name: every run of a test sees the same numbers."""
+    import zlib
+
+    return np.random.default_rng(zlib.crc32(request.node.nodeid.encode()))
+
+
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")

@@ -48,7 +48,8 @@ def test_objects_generate_is_deterministic_and_resumable(tmp_path):
     assert a["written"] == 2 and a["kept"] == 0
     b = run_json("objects", "generate", "--category", "hammer", "--count", 2, "--seed", 11, "--out", tmp_path / "b")
     for f in os.listdir(tmp_path / "a"):
-        assert open(tmp_path / "a" / f, "rb").read() == open(tmp_path / "b" / f, "rb").read()
+        if f.endswith(".usda"):
+            assert open(tmp_path / "a" / f, "rb").read() == open(tmp_path / "b" / f, "rb").read()
     again = run_json("objects", "generate", "--category", "hammer", "--count", 2, "--seed", 11, "--out", tmp_path / "a")
     assert again["kept"] == 2 and again["written"] == 0
     assert b["objects"][0]["name"] == "hammer_s11_0000"
@@ -94,15 +95,25 @@ def test_errors_exit_nonzero_and_name_the_input(tmp_path, args, needle):
 
 
 def test_main_job_on_builtin_default(tmp_path):
-    s = run_json("run", "--out", tmp_path / "out", "--count", 1, "--category", "drill", "--category", "syringe",
-                 "--grasps", 2, "--iterations", 5, "--views", 2)
+    args = ["--count", 1, "--category", "drill", "--category", "syringe", "--grasps", 2, "--iterations", 5, "--views", 2,
+            "--set", "verify.close_steps=10", "--set", "verify.push_steps=10"]
+    s = run_json("run", "--out", tmp_path / "out", *args)
     assert s["objects"]["written"] == 2 and {h["name"] for h in s["hands"]} == {"shadow", "inspire"}
     assert s["newton"]["loaded"] == 4
     assert [a["grasps"] for a in s["adapt"]] == [4, 4] and all(os.path.exists(a["view"]) for a in s["adapt"])
-    assert all(a["scenes"] == 2 for a in s["adapt"]) and s["render"]["views"] == 4
-    again = run_json("run", "--out", tmp_path / "out", "--count", 1, "--category", "drill", "--category", "syringe", "--no-newton",
-                     "--grasps", 0, "--views", 2)
-    assert again["objects"]["kept"] == 2 and again["render"]["kept"] == 4 and "adapt" not in again
+    assert all(a["scenes"] == 2 and a["verify"]["grasps"] == 4 for a in s["adapt"]) and s["render"]["views"] == 4
+    again = run_json("run", "--out", tmp_path / "out", *args)
+    assert again["objects"]["kept"] == 2 and all(st["ran"] == 0 for st in again["stages"].values())
+    assert again["adapt"] == s["adapt"]
+    st = run_json("status", tmp_path / "out")
+    assert [x["stage"] for x in st["stages"]] == ["hands", "objects", "check", "split", "contacts", "adapt", "verify", "scenes",
+                                                   "render"]
+    assert all(x["status"] == "done" and x["shards_done"] == x["shards_total"] for x in st["stages"])
+    # other settings are refused, --from redoes a stage and what depends on it
+    r = run("run", "--out", tmp_path / "out", *args, "--iterations", 6, ok=False)
+    assert r.exit_code == 2 and "adapt.iterations" in r.stderr and "--from" in r.stderr
+    redo = run_json("run", "--out", tmp_path / "out", *args[:-6], "--iterations", 6, "--views", 2, *args[-4:], "--from", "adapt")
+    assert {k for k, v in redo["stages"].items() if v["ran"]} == {"adapt", "verify", "scenes"}
 
 
 def test_console_script_entry_point():

@@ -166,20 +166,28 @@ def test_bad_object_usd_files(tmp_path, generated):
 
 
 def test_generate_batch_resumes_without_loss_or_duplicates(tmp_path):
+    from cordex_warp.errors import CordexError
+
     out = str(tmp_path / "objs")
     first = generate_batch("syringe", 3, 5, out)
     assert [r["status"] for r in first] == ["written"] * 3
-    before = {f: open(os.path.join(out, f), "rb").read() for f in os.listdir(out)}
-    # a killed run: one file missing, one truncated mid-write by someone else, stray temp file
-    names = sorted(before)
+    names = sorted(f for f in os.listdir(out) if f.endswith(".usda"))
+    before = {f: open(os.path.join(out, f), "rb").read() for f in names}
+    # a killed run: one file gone, a stray temporary file; a larger count adds to the folder
     os.remove(os.path.join(out, names[0]))
-    with open(os.path.join(out, names[1]), "w") as f:
-        f.write("#usda 1.0\n(")
+    open(os.path.join(out, f".{names[2]}.tmp99"), "w").write("partial")
     again = generate_batch("syringe", 4, 5, out)
-    assert [r["status"] for r in again] == ["written", "written", "kept", "written"]
-    after = {f: open(os.path.join(out, f), "rb").read() for f in os.listdir(out)}
+    assert [r["status"] for r in again] == ["written", "kept", "kept", "written"]
+    after = {f: open(os.path.join(out, f), "rb").read() for f in os.listdir(out) if f.endswith(".usda")}
     assert len(after) == 4 and all(after[k] == v for k, v in before.items())
     assert not [f for f in os.listdir(out) if ".tmp" in f]
+    # a file changed behind the job's back is not trusted, nor overwritten
+    with open(os.path.join(out, names[1]), "w") as f:
+        f.write("#usda 1.0\n(")
+    with pytest.raises(CordexError, match=f"{names[1]}.*changed"):
+        generate_batch("syringe", 4, 5, out)
+    assert generate_batch("syringe", 4, 5, out, restart=True)[1]["status"] == "written"
+    assert open(os.path.join(out, names[1]), "rb").read() == before[names[1]]
 
 
 # ------------------------------------------------------------------------------ import

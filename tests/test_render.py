@@ -11,7 +11,7 @@ from trimesh.ray.ray_triangle import RayMeshIntersector
 from cordex_warp.errors import CordexError
 from cordex_warp.objects import generate_object
 from cordex_warp.objects.asset import ObjectAsset
-from cordex_warp.render import DepthNoise, Renderer, RenderJob, ViewBatch, intrinsics_from_fov, look_at, project, render_dataset, sphere_views
+from cordex_warp.render import DepthNoise, RenderConfig, RenderDataset, Renderer, ViewBatch, intrinsics_from_fov, look_at, project, render_dataset, sphere_views
 from cordex_warp.scenes.object_usd import write_object_usd
 from cordex_warp.transforms import quat_to_mat
 
@@ -206,38 +206,75 @@ def test_render_bad_inputs():
         Renderer([empty], "cpu")
 
 
-def test_render_dataset_is_resumable(tmp_path):
+def test_render_dataset_is_resumable_and_readable(tmp_path, device, on_cpu):
     a = generate_object("stapler", 0, 0)
     obj = str(tmp_path / "stapler.usda")
     write_object_usd(a, obj)
-    job = RenderJob([obj], views_per_object=5, width=40, height=30, shard_size=2, points=64, noise="stereo", mode="cube", seed=2)
+    cfg = RenderConfig(views=5, width=40, height=30, shard_size=2, points=64, noise="stereo", mode="cube", seed=2)
     out = str(tmp_path / "ds")
-    s = render_dataset(job, out, device="cpu")
+    s = render_dataset([obj], out, cfg, device=device)
     assert s["views"] == 5 and s["rendered"] == 5 and s["shards"] == 3 and s["images_per_s"] > 0
     man = json.load(open(os.path.join(out, "manifest.json")))
-    assert man["format"] == "cordex-renders" and [x["views"] for x in man["shards"]] == [2, 2, 1]
-    first = dict(np.load(os.path.join(out, "shard_00001.npz")))
-    # a killed run: a shard lost (and not in the manifest), a stray temporary file
-    os.remove(os.path.join(out, "shard_00001.npz"))
-    open(os.path.join(out, ".shard_00002.npz.tmp99.npz"), "w").write("partial")
-    s2 = render_dataset(job, out, device="cpu")
-    assert s2["rendered"] == 2 and s2["kept"] == 3
-    again = dict(np.load(os.path.join(out, "shard_00001.npz")))
-    for k in first:
-        np.testing.assert_array_equal(first[k], again[k])
+    assert man["format"] == "cordex-renders" and man["version"] == 2 and [x["views"] for x in man["shards"]] == [2, 2, 1]
+    assert {x["object_id"] for x in man["shards"]} == {a.name} and man["objects"][0]["path"] == os.path.join("..", "stapler.usda")
+    shard1 = os.path.join(out, man["shards"][1]["file"])
+    first = open(shard1, "rb").read()
+    # a killed run: a shard written but never recorded, a stray temporary file beside it
+    job = json.load(open(os.path.join(out, "job.json")))
+    rec = job["stages"]["render"]
+    del rec["shards"][f"{a.name}/00001"]
+    rec["status"] = "running"
+    open(os.path.join(out, "job.json"), "w").write(json.dumps(job))
+    stray = os.path.join(os.path.dirname(shard1), ".views_00001.npz.tmp99")
+    open(stray, "w").write("partial")
+    s2 = render_dataset([obj], out, cfg, device=device)
+    assert s2["rendered"] == 2 and s2["kept"] == 3 and not os.path.exists(stray)
+    if on_cpu:
+        assert open(shard1, "rb").read() == first  # the same bytes
+    # a shard changed behind the job's back is not trusted
+    with open(shard1, "ab") as f:
+        f.write(b"x")
+    with pytest.raises(CordexError, match="changed"):
+        render_dataset([obj], out, cfg, device=device)
     # every view carries its camera, so any pixel can be checked against the mesh
-    z = dict(np.load(os.path.join(out, "shard_00000.npz")))
-    v = 0
-    k, cp, op = z["intrinsics"][v], z["cam_pose"][v], z["object_pose"][v]
-    ys, xs = np.nonzero(z["depth_clean"][v] > 0)
+    ds = RenderDataset(out)
+    assert len(ds) == 5 and ds.object_ids == [a.name] and list(ds.views_of(a.name)) == [0, 1, 2, 3, 4]
+    z = ds.view(0)
+    assert z["object_id"] == a.name and z["depth"].shape == (30, 40) and z["points"].shape == (64, 3)
+    k, cp, op = z["intrinsics"], z["cam_pose"], z["object_pose"]
+    ys, xs = np.nonzero(z["depth_clean"] > 0)
     y, x = ys[len(ys) // 2], xs[len(xs) // 2]
-    pc = z["depth_clean"][v, y, x] * np.array([(x + 0.5 - k[2]) / k[0], (y + 0.5 - k[3]) / k[1], 1.0])
+    pc = z["depth_clean"][y, x] * np.array([(x + 0.5 - k[2]) / k[0], (y + 0.5 - k[3]) / k[1], 1.0])
     pw = quat_to_mat(cp[3:]) @ pc + cp[:3]
     po = quat_to_mat(op[3:]).T @ (pw - op[:3])
     _, dist, _ = trimesh.proximity.closest_point(a.trimesh(), po[None])
     assert dist[0] < 1e-4
+    render_dataset([obj], str(tmp_path / "ds2"), cfg, device=device)
     with pytest.raises(CordexError, match="other settings"):
-        render_dataset(RenderJob([obj], 6, 40, 30, shard_size=2, points=64), out, device="cpu")
+        render_dataset([obj], str(tmp_path / "ds2"), RenderConfig(views=6, width=40, height=30, shard_size=2, points=64,
+                                                                  noise="none"), device=device)
+
+
+def test_render_views_torch_dataset(tmp_path, device):
+    import torch
+
+    from cordex_warp.training.data import RenderViews
+
+    objs = []
+    for cat in ("drill", "hammer"):
+        a = generate_object(cat, 0, 0)
+        objs.append(str(tmp_path / f"{cat}.usda"))
+        write_object_usd(a, objs[-1])
+    render_dataset(objs, str(tmp_path / "ds"), RenderConfig(views=3, width=32, height=24, shard_size=2, points=16), device=device)
+    ds = RenderViews(str(tmp_path / "ds"))
+    assert len(ds) == 6
+    item = ds[4]
+    assert item["object_id"] == "hammer_s0_0000" and item["view"] == 1
+    assert item["depth"].shape == (1, 24, 32) and item["rgb"].shape == (3, 24, 32) and item["rgb"].dtype == torch.float32
+    assert item["mask"].shape == (24, 32) and item["points"].shape == (16, 3) and item["cam_pose"].shape == (7,)
+    assert 0.0 <= float(item["rgb"].min()) and float(item["rgb"].max()) <= 1.0
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))
+    assert batch["depth"].shape == (4, 1, 24, 32) and len(batch["object_id"]) == 4
 
 
 def test_render_cli(tmp_path):

@@ -214,9 +214,15 @@ def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path)
     class Killed(Exception):
         pass
 
-    def kill_after_first(k, n, done, total, rate):
-        if k == 1:
+    class kill_after_first:  # a progress display that stops the job once the first batch is recorded
+        def __init__(self, *args):
+            pass
+
+        def update(self, n):
             raise Killed
+
+        def close(self):
+            pass
 
     out = str(tmp_path / "res.npz")
     with pytest.raises(Killed):

@@ -21,6 +21,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from ..errors import CordexError
+from ..npz_io import write_text_atomic  # noqa: F401  (re-exported: the hands' text formats are written with it)
 from ..transforms import Pose, mat_to_rpy, rpy_to_mat
 from .model import Geom, HandModel, Joint, Link
 
@@ -322,11 +323,3 @@ def _descends(m, b: int, root: int) -> bool:
             return True
         b = m.body_parentid[b]
     return False
-
-
-def write_text_atomic(path: str, text: str):
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
