@@ -76,6 +76,14 @@ def executor_options(fn):
                         help="Run the shards here, one after the other, or as tasks on a Ray cluster.")(fn)
 
 
+def _quiet_stdout():
+    """While a stage works, anything printed (Ray's messages about dead workers, library chatter) goes
+    to stderr: stdout carries the summary alone, so ``--json`` output parses."""
+    import contextlib
+
+    return contextlib.redirect_stdout(sys.stderr)
+
+
 def _progress(as_json: bool):
     from .jobs import tqdm_progress
 
@@ -171,8 +179,9 @@ def run_cmd(out, seed, categories, hands, sets, restart, from_stage, device, exe
     settings = RunSettings.build(values, parsed, labels)
     check_output(out, "folder")
     log = (lambda s: None) if as_json else (lambda s: click.echo(s, err=True))
-    summary = run_pipeline(out, settings, device=device, executor=make_executor(executor, address),
-                           progress=_progress(as_json), restart=restart, from_stage=from_stage, log=log)
+    with _quiet_stdout():
+        summary = run_pipeline(out, settings, device=device, executor=make_executor(executor, address),
+                               progress=_progress(as_json), restart=restart, from_stage=from_stage, log=log)
     lines = [f"run {out}: {summary['objects']['count']} objects ({summary['objects']['written']} written, "
              f"{summary['objects']['kept']} kept) of {len(summary['categories'])} categories, {len(summary['hands'])} hands"]
     for h in summary["hands"]:
@@ -355,8 +364,9 @@ def objects_generate(category, out, restart, executor, address, as_json, **opts)
 
     cfg = _config(ObjectsConfig, opts, ())
     check_output(out, "folder")
-    recs = generate_batch(category, cfg.count, cfg.seed, out, start=cfg.start, progress=_progress(as_json),
-                          executor=make_executor(executor, address), restart=restart)
+    with _quiet_stdout():
+        recs = generate_batch(category, cfg.count, cfg.seed, out, start=cfg.start, progress=_progress(as_json),
+                              executor=make_executor(executor, address), restart=restart)
     written = sum(r["status"] == "written" for r in recs)
     _emit(as_json, {"category": category, "seed": cfg.seed, "out": out, "written": written, "kept": len(recs) - written, "objects": recs},
           f"{category}: wrote {written}, kept {len(recs) - written} objects in {out}")
@@ -468,8 +478,9 @@ def adapt_cmd(hand, objects, contacts, sets, device, annotations, out, restart, 
 
     cfg = _config(AdaptConfig, opts, sets)
     check_output(out, "file", (".npz",))
-    s = adapt_files(hand, list(objects), list(contacts), None, out, device=device, config=cfg, annotations=annotations,
-                    executor=make_executor(executor, address), progress=_progress(as_json), restart=restart)
+    with _quiet_stdout():
+        s = adapt_files(hand, list(objects), list(contacts), None, out, device=device, config=cfg, annotations=annotations,
+                        executor=make_executor(executor, address), progress=_progress(as_json), restart=restart)
     lines = [f"wrote {s['grasps']} {s['hand']} grasps to {out} in {s['seconds']} s ({s['grasps_per_s']} grasps/s on {s['device']})",
              f"  median contact distance {_mm(s['contact_distance_mm'])}, target distance {_mm(s['target_distance_mm'])}, "
              f"penetration {_mm(s['penetration_mm'])}, energy {s['energy_initial']:.2f} -> {s['energy']:.3f}; "
@@ -511,8 +522,9 @@ def verify_cmd(grasps, out, sets, device, hand, record, restart, executor, addre
         raise CordexError(f"--record {record}", "expected comma-separated grasp indices") from None
     cfg = _config(VerifyConfig, opts, sets)
     check_output(out, "file", (".npz",))
-    s = verify_grasp_set(grasps, out, cfg, device=device, hand=hand, record=rec, restart=restart,
-                         progress=_progress(as_json), executor=make_executor(executor, address))
+    with _quiet_stdout():
+        s = verify_grasp_set(grasps, out, cfg, device=device, hand=hand, record=rec, restart=restart,
+                             progress=_progress(as_json), executor=make_executor(executor, address))
     lines = [f"verified {s['grasps']} grasps into {out}: {s['success']} succeed (stable {s['stable']}, functional "
              f"{s['functional']}, avoidance contact {s['avoid_contact']}); {s['grasps_per_s']} grasps/s on {s['device']}"]
     if s["ejected"]:
@@ -556,8 +568,9 @@ def render_cmd(objects, sets, device, out, restart, executor, address, as_json, 
         else:
             paths.append(o)
     check_output(out, "folder")
-    s = render_dataset(paths, out, cfg, device=device, progress=_progress(as_json), executor=make_executor(executor, address),
-                       restart=restart)
+    with _quiet_stdout():
+        s = render_dataset(paths, out, cfg, device=device, progress=_progress(as_json), executor=make_executor(executor, address),
+                           restart=restart)
     _emit(as_json, s, f"{s['views']} views of {len(paths)} objects in {out} ({s['rendered']} rendered, {s['kept']} kept; "
                       f"{s['images_per_s']} images/s on {s['device']})")
 

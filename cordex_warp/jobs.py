@@ -319,12 +319,16 @@ class RayExecutor:
 
     def __init__(self, address: str | None = None, max_retries: int = 3, in_flight: int | None = None):
         self.address, self.max_retries, self.in_flight = address, max_retries, in_flight
-
-    def _init(self):
         try:
-            import ray
+            import ray  # noqa: F401
         except ImportError:
             raise CordexError("--executor ray", "Ray is not installed: pip install 'cordex-warp[ray]'") from None
+        if address and address != "auto":
+            _reachable(address)  # before any work: ray.init would wait for an address that never answers
+
+    def _init(self):
+        import ray
+
         if not ray.is_initialized():
             try:
                 ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
@@ -335,8 +339,11 @@ class RayExecutor:
 
     def run(self, job: StageJob, shards: list, root: str, device) -> Iterator[tuple]:
         ray = self._init()
-        res = ray.cluster_resources()
-        gpus, cpus = float(res.get("GPU", 0)), max(1, int(res.get("CPU", 1)))
+        nodes = [n for n in ray.nodes() if n.get("Alive")]
+        gpus = any(n["Resources"].get("GPU", 0) >= 1 and n["Resources"].get("CPU", 0) >= 1 for n in nodes)
+        cpus = max(1, int(sum(n["Resources"].get("CPU", 0) for n in nodes)))
+        if not any(n["Resources"].get("CPU", 0) >= 1 for n in nodes):
+            raise CordexError(f"--address {self.address}", "the Ray cluster has no node with a CPU to run tasks on")
         task = ray.remote(_ray_shard)
         limit = self.in_flight or 2 * cpus
         todo = list(shards)
@@ -344,7 +351,7 @@ class RayExecutor:
         while todo or running:
             while todo and len(running) < limit:
                 s = todo.pop(0)
-                want_gpu = s.gpu and gpus > 0
+                want_gpu = s.gpu and gpus
                 dev = device if device else None
                 if s.gpu and not want_gpu:
                     dev = "cpu"
@@ -366,6 +373,21 @@ class RayExecutor:
                     raise cause from None
                 raise CordexError(f"stage {job.name} shard {s.key}", f"failed on the Ray cluster: {str(cause).splitlines()[-1][:300]}") from None
             yield s, out
+
+
+def _reachable(address: str, timeout: float = 5.0):
+    """Refuse a HOST:PORT that accepts no connection (``ray.init`` would wait for it for ever)."""
+    import socket
+
+    host, _, port = address.rpartition(":")
+    try:
+        port_n = int(port)
+    except ValueError:
+        raise CordexError(f"--address {address}", "expected HOST:PORT of the Ray head (or 'auto')") from None
+    try:
+        socket.create_connection((host or "127.0.0.1", port_n), timeout=timeout).close()
+    except OSError as e:
+        raise CordexError(f"--address {address}", f"no Ray cluster answers there ({e.strerror or e})") from None
 
 
 def make_executor(kind, address: str | None = None):
@@ -449,6 +471,7 @@ def run_stage(ledger: Ledger, job: StageJob, executor=None, device=None, progres
     ``subset_ok``: shards recorded earlier that this job no longer has stay recorded (a folder that
     collects work of several calls); otherwise such a job is refused as one with other settings."""
     executor = executor or LocalExecutor()
+    redo_hint = redo_hint.replace("{stage}", job.name)
     check_settings(ledger, job, redo_hint)
     records = ledger.shard_records(job.name)
     keys = {s.key for s in job.shards}

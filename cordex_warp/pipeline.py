@@ -276,7 +276,7 @@ def run_pipeline(out: str, settings: RunSettings | None = None, device=None, exe
     run = RunDir.open(out)
     t0 = time.time()
     summary: dict = {"out": out, "device": str(device), "stages": {}}
-    hint = "rerun with --restart to redo the run, or --from STAGE to redo that stage and what depends on it"
+    hint = "rerun with --from {stage} to redo that stage and what depends on it, or --restart to redo the whole run"
     with run.lock():
         if restart:
             run.forget_stages(list(run.stage_names()))

@@ -11,7 +11,7 @@ def init_warp(device: str | None = None) -> str:
     import warp as wp
 
     wp.config.log_level = logging.WARNING
-    wp.init()
+    _init_quietly(wp)
     if device is None:
         return "cuda:0" if wp.is_cuda_available() else "cpu"
     names = [str(d) for d in wp.get_devices()]
@@ -23,3 +23,34 @@ def init_warp(device: str | None = None) -> str:
 
         raise CordexError(f"--device {device}", f"not a Warp device on this machine (devices: {', '.join(names)})")
     return dev
+
+
+_DRIVER_NOTE = ("Could not find or load the NVIDIA CUDA driver", "GPU execution will not be")
+
+
+def _init_quietly(wp):
+    """``wp.init()`` without the native line it prints on machines with no CUDA driver (the CPU is
+    then used, and a ``--device cuda:0`` is refused with a clear error); anything else passes."""
+    import os
+    import sys
+    import tempfile
+
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # a captured stream without a descriptor
+        wp.init()
+        return
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), fd)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, fd)
+            os.close(saved)
+        tmp.seek(0)
+        text = tmp.read().decode("utf-8", "replace")
+    for line in text.splitlines():
+        if not any(n in line for n in _DRIVER_NOTE):
+            sys.stderr.write(line + "\n")
