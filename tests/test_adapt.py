@@ -48,7 +48,7 @@ def _state(ad, n, shrink=0.85):
 
 def _warp_terms(ad, obj, rp, rq, q, hs, osel):
     d = energy_data(ad.model, obj, rp, rq, q, hs, osel)
-    energy_and_gradient(ad.model, d, wp.Tape(), wp.ones(len(obj), dtype=float, device="cpu"))
+    energy_and_gradient(ad.model, d, wp.Tape(), wp.ones(len(obj), dtype=float, device=ad.device))
     return d.terms.numpy(), d.total.numpy(), d.fk.q.grad.numpy(), d.fk.root_pos.grad.numpy(), d.fk.root_quat.grad.numpy()
 
 
@@ -58,9 +58,9 @@ def _torch(ad):
 
 
 @pytest.mark.parametrize("name", ["inspire", "shadow"])
-def test_energy_and_gradients_match_torch_reference(hands, drill, name):
+def test_energy_and_gradients_match_torch_reference(hands, drill, name, device):
     spray = generate_object("spray_bottle", 0, 1)
-    ad = Adapter(hands[name], [drill, spray], [from_regions(drill), from_regions(spray)], "cpu", AdaptConfig(num_samples=256, seed=3))
+    ad = Adapter(hands[name], [drill, spray], [from_regions(drill), from_regions(spray)], device, AdaptConfig(num_samples=256, seed=3))
     obj, rp, rq, q, hs, osel = _state(ad, 3)
     terms, total, gq, gp, gr = _warp_terms(ad, obj, rp, rq, q, hs, osel)
     ref = _torch(ad)
@@ -78,8 +78,8 @@ def test_energy_and_gradients_match_torch_reference(hands, drill, name):
         assert np.linalg.norm(g - r) <= 1e-4 * np.linalg.norm(r) + 1e-6
 
 
-def test_torch_reference_gradient_matches_finite_differences(hands, drill):
-    ad = Adapter(hands["inspire"], [drill], [from_regions(drill)], "cpu", AdaptConfig(num_samples=128, seed=5))
+def test_torch_reference_gradient_matches_finite_differences(hands, drill, device):
+    ad = Adapter(hands["inspire"], [drill], [from_regions(drill)], device, AdaptConfig(num_samples=128, seed=5))
     obj, rp, rq, q, hs, osel = _state(ad, 2)
     h = hands["inspire"]
     q = np.clip(q, h.lower + 1e-4, h.upper - 1e-4)  # starts are clipped to the limits, where the L1 limit term has a kink
@@ -117,16 +117,26 @@ def test_mesh_queries_of_the_reference_against_trimesh(drill):
     assert np.array_equal(mesh.winding_number(torch.tensor(pts)).numpy() > 0.5, inside)
 
 
+def assert_same_optimisation(a, b, on_cpu, keys=("q", "root_pos"), atol=1e-4):
+    """Two runs of one optimisation give the same grasps: bit for bit on the CPU. On a GPU the
+    energy kernels' atomic adds sum in another order from run to run (floating-point addition is
+    not associative), so there the results agree only to that round-off, grown over the iterations."""
+    for k in keys:
+        if on_cpu:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        else:
+            np.testing.assert_allclose(a[k], b[k], rtol=0, atol=atol, err_msg=k)
+
+
 @pytest.mark.parametrize("name", ["inspire", "shadow"])
-def test_optimiser_lowers_energy_keeps_limits_and_is_deterministic(hands, name):
+def test_optimiser_lowers_energy_keeps_limits_and_is_deterministic(hands, name, device, on_cpu):
     h = hands[name]
     cfg = AdaptConfig(num_samples=256, iterations=60, seed=11)
-    r1 = Adapter(h, [box_asset()], [pinch_contacts()], "cpu", cfg).run(4)
-    r2 = Adapter(h, [box_asset()], [pinch_contacts()], "cpu", AdaptConfig(num_samples=256, iterations=60, seed=11)).run(4)
+    r1 = Adapter(h, [box_asset()], [pinch_contacts()], device, cfg).run(4)
+    r2 = Adapter(h, [box_asset()], [pinch_contacts()], device, AdaptConfig(num_samples=256, iterations=60, seed=11)).run(4)
     assert np.median(r1["energy"]) < 0.5 * np.median(r1["energy_initial"])
     assert np.all(r1["q"] >= h.lower - 1e-6) and np.all(r1["q"] <= h.upper + 1e-6)
-    np.testing.assert_array_equal(r1["q"], r2["q"])
-    np.testing.assert_array_equal(r1["root_pos"], r2["root_pos"])
+    assert_same_optimisation(r1, r2, on_cpu)
     assert np.all(r1["accepted_steps"] > 0)
     # every finger with a target resolved to one of its candidates, on the right finger's links
     c = h.points
@@ -137,12 +147,12 @@ def test_optimiser_lowers_energy_keeps_limits_and_is_deterministic(hands, name):
 
 
 @pytest.mark.parametrize("name", ["inspire", "shadow"])
-def test_contact_prior_alone_reaches_the_targets(hands, name):
+def test_contact_prior_alone_reaches_the_targets(hands, name, device):
     """With only the contact prior (and joint limits), the optimiser puts the designated
     fingers on their targets: the optimiser and the gradients do their job end to end."""
     cfg = AdaptConfig(num_samples=256, iterations=600, seed=2, close_gap=None)  # the optimiser alone, no closing
     cfg.weights.update(stab=0.0, aux=0.0, pen=0.0, spen=0.0)
-    r = Adapter(hands[name], [box_asset()], [pinch_contacts()], "cpu", cfg).run(8)
+    r = Adapter(hands[name], [box_asset()], [pinch_contacts()], device, cfg).run(8)
     target = np.nanmax(r["target_distance"], axis=1)
     assert np.median(target) < 0.004
 
@@ -168,13 +178,13 @@ def test_contacts_from_regions(drill, tmp_path):
     assert two.fingers["index"]["position"][:, 2].mean() > two.fingers["middle"]["position"][:, 2].mean()
 
 
-def test_adapt_files_writes_a_readable_grasp_set(tmp_path, drill):
+def test_adapt_files_writes_a_readable_grasp_set(tmp_path, drill, device):
     obj = str(tmp_path / "drill.usda")
     write_object_usd(drill, obj)
     con = str(tmp_path / "c.json")
     from_regions(drill, obj).save(con)
     out = str(tmp_path / "g" / "grasps.npz")
-    s = adapt_files("inspire", [obj], [con], 3, out, device="cpu", config=AdaptConfig(iterations=20, num_samples=256))
+    s = adapt_files("inspire", [obj], [con], 3, out, device=device, config=AdaptConfig(iterations=20, num_samples=256))
     for k in ("grasps", "out", "contact_distance_mm", "penetration_mm"):
         assert k in s
     assert s["grasps"] == 3 and os.path.exists(out)
@@ -188,7 +198,7 @@ def test_adapt_files_writes_a_readable_grasp_set(tmp_path, drill):
     assert np.allclose(np.linalg.norm(arrays["root_quat"], axis=1), 1.0)
 
 
-def test_adapt_bad_inputs(tmp_path, drill):
+def test_adapt_bad_inputs(tmp_path, drill, device):
     obj = str(tmp_path / "drill.usda")
     write_object_usd(drill, obj)
     good = from_regions(drill, obj)
@@ -203,13 +213,13 @@ def test_adapt_bad_inputs(tmp_path, drill):
     far = ContactSet(drill.name, {"index": {"position": good.fingers["index"]["position"] + 0.05,
                                             "normal": good.fingers["index"]["normal"], "confidence": np.ones(3)}})
     with pytest.raises(CordexError, match="from the surface"):
-        adapt_files("inspire", [obj], [write(far, "far.json")], 2, out, "cpu", cfg)
+        adapt_files("inspire", [obj], [write(far, "far.json")], 2, out, device, cfg)
     nan = json.load(open(write(good, "nan.json")))
     nan["fingers"]["index"][0]["position"][0] = float("nan")
     with open(tmp_path / "nan.json", "w") as f:
         json.dump(nan, f)
     with pytest.raises(CordexError, match="NaN"):
-        adapt_files("inspire", [obj], [str(tmp_path / "nan.json")], 2, out, "cpu", cfg)
+        adapt_files("inspire", [obj], [str(tmp_path / "nan.json")], 2, out, device, cfg)
     # a finger the hand does not have
     from cordex_warp.hands import load_hand
 
@@ -219,15 +229,15 @@ def test_adapt_bad_inputs(tmp_path, drill):
     (tmp_path / "gripper.cordex.json").write_text(json.dumps(TWO_FINGER_ANN))
     wrong = ContactSet(drill.name, {"ring": good.fingers["index"]})
     with pytest.raises(CordexError, match="not a finger of hand"):
-        Adapter(load_hand(str(tmp_path / "gripper.urdf")), [drill], [wrong], "cpu", cfg)
+        Adapter(load_hand(str(tmp_path / "gripper.urdf")), [drill], [wrong], device, cfg)
     with pytest.raises(CordexError, match="missing mesh prim|no such file"):
-        adapt_files("inspire", [str(tmp_path / "nothing.usda")], [write(good, "g.json")], 2, out, "cpu", cfg)
+        adapt_files("inspire", [str(tmp_path / "nothing.usda")], [write(good, "g.json")], 2, out, device, cfg)
     assert not os.path.exists(out)
     with pytest.raises(CordexError, match="one contacts file per object"):
-        adapt_files("inspire", [obj, obj], [write(good, "g.json")], 2, out, "cpu", cfg)
+        adapt_files("inspire", [obj, obj], [write(good, "g.json")], 2, out, device, cfg)
 
 
-def test_cli_contacts_and_adapt(tmp_path):
+def test_cli_contacts_and_adapt(tmp_path, device):
     from click.testing import CliRunner
 
     from cordex_warp.cli import main
@@ -239,7 +249,7 @@ def test_cli_contacts_and_adapt(tmp_path):
     res = r.invoke(main, ["contacts", "from-regions", obj, "--out", con, "--json"])
     assert res.exit_code == 0 and json.loads(res.stdout)["fingers"] == {"thumb": 3}
     res = r.invoke(main, ["adapt", "--hand", "shadow", "--object", obj, "--contacts", con, "--num", "2", "--iterations", "5",
-                          "--samples", "128", "--device", "cpu", "--out", str(tmp_path / "g.npz"), "--json"])
+                          "--samples", "128", "--device", device, "--out", str(tmp_path / "g.npz"), "--json"])
     assert res.exit_code == 0, res.output
     s = json.loads(res.stdout)
     assert s["grasps"] == 2 and {"contact_distance_mm", "penetration_mm", "out"} <= set(s)
@@ -247,13 +257,13 @@ def test_cli_contacts_and_adapt(tmp_path):
     assert res.exit_code == 2 and "--num" in res.stderr
 
 
-def test_closing_brings_every_closing_joint_to_contact_or_its_limit(hands):
+def test_closing_brings_every_closing_joint_to_contact_or_its_limit(hands, device):
     """After optimising, each closing actuator advanced until what it moves touches (analytic box oracle)."""
     from test_verify import hand_box_clearance
 
     h = hands["inspire"]
     cfg = AdaptConfig(num_samples=256, iterations=30, seed=3)
-    r = Adapter(h, [box_asset()], [pinch_contacts()], "cpu", cfg).run(4)
+    r = Adapter(h, [box_asset()], [pinch_contacts()], device, cfg).run(4)
     half = np.array([0.025, 0.025, 0.06])
     moved = {a: {l for l in range(h.num_links) if any(h.link_joint[k] >= 0 and h.joint_src[h.link_joint[k]] == a
                                                      for k in _chain(h, l))} for a in range(h.dof)}
@@ -269,16 +279,16 @@ def test_closing_brings_every_closing_joint_to_contact_or_its_limit(hands):
     assert checked > 0
 
 
-def test_closing_never_leaves_a_grasp_deeper_in_the_object(hands):
+def test_closing_never_leaves_a_grasp_deeper_in_the_object(hands, device, on_cpu):
     """Backing a finger off only helps when the object is in front of it: with the object behind it
     (the Inspire thumb's back against a spray bottle), opening drove it 2 cm in; the closing must
     not make any grasp's interpenetration worse than the optimiser left it."""
     a = generate_object("spray_bottle", 0, 0)
     # oversample 1: the selection after the closing would keep different grasps of the two runs
     cfg = lambda gap: AdaptConfig(num_samples=1024, iterations=300, seed=0, close_gap=gap, oversample=1)  # noqa: E731
-    before = Adapter(hands["inspire"], [a], [from_regions(a)], "cpu", cfg(None)).run(8)
-    after = Adapter(hands["inspire"], [a], [from_regions(a)], "cpu", cfg(AdaptConfig.close_gap)).run(8)
-    np.testing.assert_array_equal(before["root_pos"], after["root_pos"])  # the same optimisation
+    before = Adapter(hands["inspire"], [a], [from_regions(a)], device, cfg(None)).run(8)
+    after = Adapter(hands["inspire"], [a], [from_regions(a)], device, cfg(AdaptConfig.close_gap)).run(8)
+    assert_same_optimisation(before, after, on_cpu, keys=("root_pos",))  # the same optimisation
     assert (after["penetration"] <= before["penetration"] + 1.0e-3).all(), (before["penetration"], after["penetration"])
 
 
@@ -290,13 +300,23 @@ def _chain(h, link):
     return out
 
 
-def test_graph_captured_optimisation_runs_every_iteration(hands):
-    """A captured graph is recorded, not run: the captured loop must match the plain loop exactly."""
-    cfg = lambda: AdaptConfig(num_samples=128, iterations=6, seed=5, close_gap=None)  # noqa: E731
-    plain = Adapter(hands["inspire"], [box_asset()], [pinch_contacts()], "cpu", cfg()).run(2, capture=False)
-    graph = Adapter(hands["inspire"], [box_asset()], [pinch_contacts()], "cpu", cfg()).run(2, capture=True)
-    np.testing.assert_array_equal(plain["q"], graph["q"])
-    np.testing.assert_array_equal(plain["root_pos"], graph["root_pos"])
+def test_graph_captured_optimisation_runs_every_iteration(hands, device, on_cpu, monkeypatch):
+    """A captured graph is recorded, not run: the captured loops (the optimiser's iterations and the
+    closing's steps) must match the plain launches. On the CPU ``capture=True`` replays a recorded
+    Warp graph; on a GPU the default (``capture=None``) is the CUDA graph (``pytest --device cuda:0``)."""
+    from test_verify import count_graph_replays
+
+    replays = count_graph_replays(monkeypatch)
+    cfg = lambda: AdaptConfig(num_samples=128, iterations=6, seed=5, close_steps=4, oversample=1)  # noqa: E731
+    run = lambda capture: Adapter(hands["inspire"], [box_asset()], [pinch_contacts()], device, cfg()).run(2, capture=capture)  # noqa: E731
+    plain = run(False)
+    assert not replays
+    graph = run(True if on_cpu else None)  # None: a CUDA graph on CUDA devices, plain launches on the CPU
+    c = cfg()
+    assert len(replays) == (c.iterations - 1) + (c.close_steps - 1)  # the first pass of each loop runs, the rest replay
+    assert_same_optimisation(plain, graph, on_cpu, keys=("q", "root_pos", "root_quat"), atol=1e-5)
+    if not on_cpu:
+        np.testing.assert_allclose(plain["energy"], graph["energy"], rtol=1e-4)
 
 
 def cylinder_asset():
@@ -328,7 +348,7 @@ INSPIRE_BOX_PINCH = pytest.mark.xfail(strict=True, reason="open (issue 3): on th
                                        ("box_regions", "inspire"), ("box_regions", "shadow"),
                                        ("cylinder", "inspire"), ("cylinder", "shadow"), ("syringe", "inspire"), ("syringe", "shadow"),
                                        ("drill", "inspire"), ("drill", "shadow"), ("spray_bottle", "inspire"), ("spray_bottle", "shadow")])
-def test_most_grasps_touch_their_targets_without_penetrating(hands, name, what):
+def test_most_grasps_touch_their_targets_without_penetrating(hands, name, what, device):
     """The issue's bar on simple objects and a generated object with contacts from its labelled
     regions: most grasps end with every designated finger within 2 mm of the surface, less than
     1 mm of interpenetration and the joints within their limits."""
@@ -344,7 +364,7 @@ def test_most_grasps_touch_their_targets_without_penetrating(hands, name, what):
     else:
         asset = generate_object(what, 0, 0)
         cs = from_regions(asset)
-    r = Adapter(h, [asset], [cs], "cpu", AdaptConfig(num_samples=1024, iterations=300, seed=0)).run(8)
+    r = Adapter(h, [asset], [cs], device, AdaptConfig(num_samples=1024, iterations=300, seed=0)).run(8)
     cd = np.nanmax(r["contact_distance"], axis=1)
     ok = (cd < 0.002) & (r["penetration"] < 0.001) & (r["joint_violation"] <= 1e-6)
     assert ok.mean() >= 0.5, (cd, r["penetration"])
@@ -355,27 +375,31 @@ def test_most_grasps_touch_their_targets_without_penetrating(hands, name, what):
             assert r["contact_distance"][i, f] == pytest.approx(_finger_contact_oracle(h, r, i, f, mesh), abs=2e-5)
 
 
-def test_oversampling_keeps_the_grasps_that_touch_without_penetrating_then_the_lowest_energy(hands):
+def test_oversampling_keeps_the_grasps_that_touch_without_penetrating_then_the_lowest_energy(hands, device, on_cpu):
     h = hands["inspire"]
     objs = [box_asset(), cylinder_asset()]
     sets = [pinch_contacts(), from_regions(objs[1])]
     cfg = lambda k: AdaptConfig(num_samples=128, iterations=8, seed=4, oversample=k)  # noqa: E731
-    full = Adapter(h, objs, sets, "cpu", cfg(1)).run(6)  # the same optimisation, all of it
+    full = Adapter(h, objs, sets, device, cfg(1)).run(6)  # the same optimisation, all of it
     cd = np.nanmax(full["contact_distance"], axis=1)
     good = (cd < 0.002) & (full["penetration"] < 0.001) & (full["joint_violation"] <= 1e-6)
     lowest = [set(np.nonzero(full["object_index"] == o)[0][np.argsort(full["energy"][full["object_index"] == o])[:3]]) for o in range(2)]
     assert not all(good[list(lo)].all() for lo in lowest)  # energy alone would keep failing grasps here
-    kept = Adapter(h, objs, sets, "cpu", cfg(2)).run(3)
+    kept = Adapter(h, objs, sets, device, cfg(2)).run(3)
     np.testing.assert_array_equal(kept["object_index"], [0, 0, 0, 1, 1, 1])
     assert all(len(v) == 6 for v in kept.values())
     for o in range(2):
         i = np.nonzero(full["object_index"] == o)[0]
         # good grasps first (lowest energy among them), then the lowest-energy of the rest
         order = sorted(i, key=lambda j: (not good[j], full["energy"][j]))[:3]
-        np.testing.assert_array_equal(np.sort(kept["energy"][kept["object_index"] == o]), np.sort(full["energy"][order]))
+        mine, theirs = np.sort(kept["energy"][kept["object_index"] == o]), np.sort(full["energy"][order])
+        if on_cpu:  # the same optimisation bit for bit; GPU atomics reorder the energy's float sums
+            np.testing.assert_array_equal(mine, theirs)
+        else:
+            np.testing.assert_allclose(mine, theirs, rtol=1e-4)
 
 
-def test_reported_interpenetration_matches_the_analytic_depth_of_every_primitive(hands):
+def test_reported_interpenetration_matches_the_analytic_depth_of_every_primitive(hands, device):
     """On the box pinch (where the Inspire palm ends pressed into the box), the interpenetration
     the adaptation reports is the depth of the hand's primitives in the box: dense points on every
     capsule axis and box surface against the box's analytic signed distance. With only its
@@ -383,7 +407,7 @@ def test_reported_interpenetration_matches_the_analytic_depth_of_every_primitive
     from cordex_warp.transforms import quat_to_mat
 
     h = hands["inspire"]
-    r = Adapter(h, [box_asset()], [pinch_contacts()], "cpu", AdaptConfig(num_samples=1024, seed=0, oversample=1)).run(8)
+    r = Adapter(h, [box_asset()], [pinch_contacts()], device, AdaptConfig(num_samples=1024, seed=0, oversample=1)).run(8)
     half = np.array([0.025, 0.025, 0.06])
 
     def box_sdf(x):
@@ -414,7 +438,7 @@ def _core_points_kernel(kind: wp.array(dtype=wp.int32), size: wp.array(dtype=wp.
     out[g, k] = p
 
 
-def test_numpy_core_points_match_the_closing_kernels(hands):
+def test_numpy_core_points_match_the_closing_kernels(hands, device):
     """The lever bounds of the closing step are computed on the NumPy twin of the kernels' core points."""
     from cordex_warp.adapt import geom_core_points
     from cordex_warp.kernels.losses import geom_arrays
@@ -422,9 +446,9 @@ def test_numpy_core_points_match_the_closing_kernels(hands):
     from cordex_warp.transforms import quat_to_mat
 
     for h in hands.values():
-        ga = geom_arrays(h.geoms, "cpu")
-        out = wp.zeros((len(h.geoms), CORE_POINTS), dtype=wp.vec3, device="cpu")
-        wp.launch(_core_points_kernel, dim=out.shape, inputs=[ga["kind"], ga["size"]], outputs=[out], device="cpu")
+        ga = geom_arrays(h.geoms, device)
+        out = wp.zeros((len(h.geoms), CORE_POINTS), dtype=wp.vec3, device=device)
+        wp.launch(_core_points_kernel, dim=out.shape, inputs=[ga["kind"], ga["size"]], outputs=[out], device=device)
         local = out.numpy().astype(np.float64)
         expect = np.stack([local[g] @ quat_to_mat(geom.pose.q).T + geom.pose.p for g, geom in enumerate(h.geoms)])
         np.testing.assert_allclose(geom_core_points(h), expect, atol=1e-6)

@@ -36,18 +36,18 @@ def test_builtin_dof_joints_and_limits(hands):
 
 
 @pytest.mark.parametrize("name", ["shadow", "inspire"])
-def test_palm_to_middle_fingertip_length(hands, name):
+def test_palm_to_middle_fingertip_length(hands, name, device):
     h = hands[name]
-    res = fk(h, np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]), np.zeros((1, h.dof)), device="cpu")
+    res = fk(h, np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]), np.zeros((1, h.dof)), device=device)
     tip = res["points"][0, h.point_slices["fingertip"]][h.fingers.index("middle")]
     assert np.linalg.norm(tip) == pytest.approx(REFERENCE_TIP[name], rel=0.05)
 
 
 @pytest.mark.parametrize("name", ["shadow", "inspire"])
-def test_warp_fk_matches_numpy_reference(hands, name, rng):
+def test_warp_fk_matches_numpy_reference(hands, name, rng, device):
     h = hands[name]
     rp, rq, q = random_grasps(h, 64, rng)
-    out = fk(h, rp, rq, q, device="cpu")
+    out = fk(h, rp, rq, q, device=device)
     R, P = h.fk_numpy(rp, rq, q)
     assert np.abs(out["link_pos"] - P).max() < 1e-5
     assert np.abs(quat_to_mat(out["link_quat"]) - R).max() < 1e-5
@@ -78,10 +78,10 @@ def _newton_body_positions(path, fmt, hand, rp, rq, q):
 
 @pytest.mark.parametrize("fmt", ["usd", "mjcf", "urdf"])
 @pytest.mark.parametrize("name", ["shadow", "inspire"])
-def test_fk_matches_newton_eval_fk(hands, exported, name, fmt, rng):
+def test_fk_matches_newton_eval_fk(hands, exported, name, fmt, rng, device):
     h = hands[name]
     rp, rq, q = random_grasps(h, 3, rng)
-    ours = fk(h, rp, rq, q, device="cpu")["link_pos"]
+    ours = fk(h, rp, rq, q, device=device)["link_pos"]
     for k in range(3):
         _, theirs = _newton_body_positions(exported[(name, fmt)], fmt, h, rp[k], rq[k], q[k])
         assert np.abs(theirs - ours[k]).max() < 1e-5
@@ -107,7 +107,7 @@ def test_newton_reads_mimic_couplings_from_usd(hands, exported):
 
 
 @pytest.mark.parametrize("name", ["shadow", "inspire"])
-def test_fk_matches_pytorch_kinematics_on_exported_urdf(hands, exported, name, rng):
+def test_fk_matches_pytorch_kinematics_on_exported_urdf(hands, exported, name, rng, device):
     import pytorch_kinematics as pk
     import torch
 
@@ -119,7 +119,7 @@ def test_fk_matches_pytorch_kinematics_on_exported_urdf(hands, exported, name, r
     qf = h.full_q(q)
     th = torch.tensor(qf[:, [h.joint_names.index(n) for n in names]])
     frames = chain.forward_kinematics(th)
-    ours = fk(h, rp, rq, q, device="cpu")["link_pos"]
+    ours = fk(h, rp, rq, q, device=device)["link_pos"]
     R = quat_to_mat(rq)
     for i, link in enumerate(h.links):
         local = frames[link.name].get_matrix().numpy()[:, :3, 3]
@@ -134,21 +134,22 @@ def _weighted_sum(a: wp.array2d(dtype=wp.vec3), w: wp.array2d(dtype=wp.vec3), ou
 
 
 @pytest.mark.parametrize("name", ["shadow", "inspire"])
-def test_fk_tape_gradients_match_finite_differences(hands, name, rng):
+def test_fk_tape_gradients_match_finite_differences(hands, name, rng, device):
     h = hands[name]
     n = 3
     rp, rq, q = random_grasps(h, n, rng)
-    m = HandArrays.from_model(h, "cpu")
+    m = HandArrays.from_model(h, device)
     d = FKData.zeros(m, n, requires_grad=True)
     d.root_pos.assign(rp.astype(np.float32))
     d.root_quat.assign(np.concatenate([rq[:, 1:], rq[:, :1]], 1).astype(np.float32))
     d.q.assign(q.astype(np.float32))
     w = rng.normal(size=(n, m.num_points, 3))
-    loss = wp.zeros(1, dtype=float, requires_grad=True)
+    loss = wp.zeros(1, dtype=float, requires_grad=True, device=device)
     tape = wp.Tape()
     with tape:
         forward_kinematics(m, d)
-        wp.launch(_weighted_sum, dim=(n, m.num_points), inputs=[d.point_pos, wp.array(w.astype(np.float32), dtype=wp.vec3)], outputs=[loss])
+        w_arr = wp.array(w.astype(np.float32), dtype=wp.vec3, device=device)
+        wp.launch(_weighted_sum, dim=(n, m.num_points), inputs=[d.point_pos, w_arr], outputs=[loss], device=device)
     tape.backward(loss)
 
     def energy(q_, rp_, rq_):
@@ -261,7 +262,7 @@ TWO_FINGER_ANN = {
 }
 
 
-def test_any_urdf_hand_loads_with_an_annotation_file(tmp_path, rng):
+def test_any_urdf_hand_loads_with_an_annotation_file(tmp_path, rng, device):
     urdf = tmp_path / "gripper.urdf"
     urdf.write_text(TWO_FINGER_URDF)
     (tmp_path / "gripper.cordex.json").write_text(json.dumps(TWO_FINGER_ANN))
@@ -275,7 +276,7 @@ def test_any_urdf_hand_loads_with_an_annotation_file(tmp_path, rng):
         r = 0.008 if h.links[h.contacts.link[i]].name.endswith("mid") else 0.007
         assert np.hypot(*h.contacts.pos[i, :2]) == pytest.approx(r, abs=1e-9)
     rp, rq, q = random_grasps(h, 8, rng)
-    assert np.abs(fk(h, rp, rq, q, device="cpu")["points"] - h.points_numpy(rp, rq, q)[0]).max() < 1e-5
+    assert np.abs(fk(h, rp, rq, q, device=device)["points"] - h.points_numpy(rp, rq, q)[0]).max() < 1e-5
     # the same hand through MJCF (via MuJoCo's compiler) and back through USD gives the same FK
     export_hand(h, "mjcf", str(tmp_path / "g.xml"))
     export_hand(h, "usd", str(tmp_path / "g.usda"))
@@ -342,7 +343,7 @@ def test_bad_hand_inputs(tmp_path, hands):
 
 
 @pytest.mark.parametrize("name", ["shadow", "inspire"])
-def test_torch_fk_for_training_matches_warp_and_is_differentiable(hands, name, rng):
+def test_torch_fk_for_training_matches_warp_and_is_differentiable(hands, name, rng, device):
     import torch
 
     from cordex_warp.training.kinematics import TorchHandFK, as_tensor
@@ -352,7 +353,7 @@ def test_torch_fk_for_training_matches_warp_and_is_differentiable(hands, name, r
     rp, rq, q = random_grasps(h, 8, rng)
     qt = as_tensor(q, t).requires_grad_(True)
     x, n = t.points(as_tensor(rp, t), as_tensor(rq, t), qt)
-    ours = fk(h, rp, rq, q, device="cpu")
+    ours = fk(h, rp, rq, q, device=device)
     assert np.abs(x.detach().numpy() - ours["points"]).max() < 1e-5
     assert np.abs(n.detach().numpy() - ours["normals"]).max() < 1e-5
     x[:, h.point_slices["fingertip"]].sum().backward()

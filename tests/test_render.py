@@ -49,11 +49,11 @@ def views_of(eyes, target=(0, 0, 0), pose=(0, 0, 0, 1.0, 0, 0, 0)):
     return ViewBatch(W, H, k, np.stack([look_at(e, target) for e in eyes]), [[(0, np.array(pose, float))] for _ in eyes])
 
 
-def test_box_depth_is_analytic():
+def test_box_depth_is_analytic(device):
     half = np.array([0.1, 0.05, 0.15])
     a = asset_of(trimesh.creation.box(2 * half))
     vb = views_of([[1.0, 0.2, 0.3], [-0.4, -0.8, 0.5], [0.0, 0.01, -1.0]])
-    out = Renderer([a], "cpu").render(vb)
+    out = Renderer([a], device).render(vb)
     depth = out["depth"].numpy()
     for v in range(len(vb)):
         o, d, R = rays(vb, v)
@@ -69,11 +69,11 @@ def test_box_depth_is_analytic():
         assert not (mismatch & ~edge_pixels(hit.reshape(H, W))).any()
 
 
-def test_sphere_depth_matches_analytic_within_tessellation():
+def test_sphere_depth_matches_analytic_within_tessellation(device):
     r = 0.1
     a = asset_of(trimesh.creation.icosphere(subdivisions=5, radius=r))
     vb = views_of([[0.5, 0.1, 0.2], [0.0, -0.45, -0.2]])
-    depth = Renderer([a], "cpu").render(vb)["depth"].numpy()
+    depth = Renderer([a], device).render(vb)["depth"].numpy()
     for v in range(len(vb)):
         o, d, _ = rays(vb, v)
         b, c = (d * o).sum(1), (o @ o) - r * r
@@ -90,10 +90,10 @@ def test_sphere_depth_matches_analytic_within_tessellation():
 
 
 @pytest.mark.parametrize("category", ["drill", "spray_bottle", "syringe"])
-def test_depth_and_part_masks_match_trimesh_on_generated_objects(category):
+def test_depth_and_part_masks_match_trimesh_on_generated_objects(category, device):
     a = generate_object(category, 0, 1)
     vb = sphere_views(0, 0.45, 3, W, H, 45.0, np.random.default_rng(0))
-    out = Renderer([a], "cpu").render(vb)
+    out = Renderer([a], device).render(vb)
     depth, mask, normal = out["depth"].numpy(), out["mask"].numpy(), out["normal"].numpy()
     caster = RayMeshIntersector(a.trimesh())
     label = np.ones(len(a.faces), int)
@@ -127,10 +127,10 @@ def _coverage(points, samples):
     return np.sqrt(((points[:, None] - samples[None]) ** 2).sum(-1).min(1)).max()
 
 
-def test_backprojection_reprojects_and_lies_on_the_surface():
+def test_backprojection_reprojects_and_lies_on_the_surface(device):
     a = generate_object("hammer", 0, 0)
     vb = sphere_views(0, 0.6, 2, W, H, 45.0)
-    r = Renderer([a], "cpu")
+    r = Renderer([a], device)
     out = r.render(vb)
     pc, pw = r.backproject(out)
     pc, pw, depth = pc.numpy(), pw.numpy(), out["depth"].numpy()
@@ -159,16 +159,17 @@ def test_backprojection_reprojects_and_lies_on_the_surface():
         assert _coverage(valid, fps[v]) <= _coverage(valid, host) * 1.05 + 1e-6
 
 
-def test_noise_model():
+def test_noise_model(device):
     a = generate_object("aerosol_can", 0, 0)
     vb = sphere_views(0, 0.5, 2, W, H, 45.0)
-    r = Renderer([a], "cpu")
+    r = Renderer([a], device)
     clean = r.render(vb)
     np.testing.assert_array_equal(clean["depth"].numpy(), clean["depth_clean"].numpy())
     noisy1 = r.render(vb, DepthNoise.preset("stereo"), seed=4)
     noisy2 = r.render(vb, DepthNoise.preset("stereo"), seed=4)
     d0, d1 = clean["depth"].numpy(), noisy1["depth"].numpy()
-    np.testing.assert_array_equal(d1, noisy2["depth"].numpy())  # deterministic for a seed
+    # deterministic for a seed, on a GPU too: per-pixel noise, and the ray cast's atomics are min/max (order-free)
+    np.testing.assert_array_equal(d1, noisy2["depth"].numpy())
     assert np.all(d1[d0 == 0] == 0)  # no depth appears from nothing
     valid = d1 > 0
     assert 0.5 < valid.sum() / (d0 > 0).sum() < 1.0  # edges / grazing angles drop pixels
@@ -180,20 +181,25 @@ def test_noise_model():
         DepthNoise.preset("lidar")
 
 
-def test_zero_copy_torch_view():
+def test_zero_copy_torch_view(device):
+    import torch
     import warp as wp
 
+    if wp.get_device(device).is_cuda and not torch.cuda.is_available():
+        pytest.skip("this PyTorch has no CUDA: no zero-copy view of a GPU array")
     a = generate_object("pipette", 0, 0)
-    out = Renderer([a], "cpu").render(sphere_views(0, 0.4, 1, 32, 24, 45.0))
+    out = Renderer([a], device).render(sphere_views(0, 0.4, 1, 32, 24, 45.0))
     t = wp.to_torch(out["depth"])
     assert t.shape == (1, 24, 32)
     t[0, 0, 0] = 123.0  # same memory
+    if t.is_cuda:  # the write runs on PyTorch's stream, the read back on Warp's
+        torch.cuda.synchronize()
     assert out["depth"].numpy()[0, 0, 0] == 123.0
 
 
-def test_render_bad_inputs():
+def test_render_bad_inputs(device):
     a = generate_object("drill", 0, 0)
-    r = Renderer([a], "cpu")
+    r = Renderer([a], device)
     with pytest.raises(CordexError, match="no object is in view"):
         r.render(views_of([[1.0, 0, 0]], target=(2.0, 0, 0)))
     with pytest.raises(CordexError, match="fx and fy must be positive"):
@@ -203,7 +209,7 @@ def test_render_bad_inputs():
     empty = generate_object("drill", 0, 0)
     empty.faces = np.zeros((0, 3), np.int64)
     with pytest.raises(CordexError, match="empty mesh"):
-        Renderer([empty], "cpu")
+        Renderer([empty], device)
 
 
 def test_render_dataset_is_resumable_and_readable(tmp_path, device, on_cpu):
@@ -277,7 +283,7 @@ def test_render_views_torch_dataset(tmp_path, device):
     assert batch["depth"].shape == (4, 1, 24, 32) and len(batch["object_id"]) == 4
 
 
-def test_render_cli(tmp_path):
+def test_render_cli(tmp_path, device):
     from click.testing import CliRunner
 
     from cordex_warp.cli import main
@@ -285,7 +291,7 @@ def test_render_cli(tmp_path):
     r = CliRunner()
     assert r.invoke(main, ["objects", "generate", "--category", "glue_gun", "--count", "2", "--out", str(tmp_path / "objs")]).exit_code == 0
     res = r.invoke(main, ["render", "--object", str(tmp_path / "objs"), "--views", "2", "--width", "32", "--height", "24",
-                          "--points", "32", "--device", "cpu", "--out", str(tmp_path / "ds"), "--json"])
+                          "--points", "32", "--device", device, "--out", str(tmp_path / "ds"), "--json"])
     assert res.exit_code == 0, res.output
     s = json.loads(res.stdout)
     assert s["views"] == 4 and s["out"] == str(tmp_path / "ds") and s["images_per_s"] > 0

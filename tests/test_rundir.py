@@ -218,3 +218,23 @@ def test_ledger_survives_a_torn_journal_line(tmp_path):
         r = run_stage(led, job)
     assert calls == ["s1", "s2"] and r.reused == 1 and r.summaries["s0"] == {"k": "s0"}
     assert json.load(open(tmp_path / "m.json"))["stages"]["t"]["status"] == "done"
+
+
+def test_scenes_show_each_objects_best_verified_grasp(reference):
+    import numpy as np
+
+    from cordex_warp.grasps import GraspSet
+    from cordex_warp.scenes.usd_io import get_attr, open_stage
+    from cordex_warp.verify import VerifyResults
+
+    man = json.load(open(reference / "run.json"))
+    for oid in man["objects"]:
+        gs = GraspSet.load(str(reference / "grasps" / "inspire" / f"{oid}.npz"))
+        ok = VerifyResults.load(str(reference / "verify" / "inspire" / f"{oid}.npz")).arrays["success"]
+        e = gs.arrays["energy"]
+        best = int(np.argmin(np.where(ok, e, np.inf))) if ok.any() else int(np.argmin(e))  # verified first, then energy
+        stage = open_stage(str(reference / "scenes" / "inspire" / f"{oid}.usda"))
+        assert get_attr(stage.GetPrimAtPath("/World"), "cordex:graspIndex") == best, oid
+        assert gs.object_ids == [oid] and len(gs) == 2
+    page = open(reference / "views" / "inspire.html").read()
+    assert all(oid in page for oid in man["objects"])  # one page, every object (one at a time)

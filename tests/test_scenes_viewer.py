@@ -16,7 +16,7 @@ from cordex_warp.errors import CordexError
 
 
 @pytest.fixture(scope="module")
-def grasp_files(tmp_path_factory):
+def grasp_files(tmp_path_factory, device):
     """An object, its contacts and a small Inspire grasp set on disk."""
     d = tmp_path_factory.mktemp("gs")
     r = CliRunner()
@@ -26,7 +26,7 @@ def grasp_files(tmp_path_factory):
     assert r.invoke(main, ["contacts", "from-regions", obj, "--out", con]).exit_code == 0
     g = str(d / "grasps.npz")
     res = r.invoke(main, ["adapt", "--hand", "inspire", "--object", obj, "--contacts", con, "--num", "3", "--iterations", "3",
-                          "--samples", "64", "--device", "cpu", "--out", g])
+                          "--samples", "64", "--device", device, "--out", g])
     assert res.exit_code == 0, res.output
     return d, obj, con, g
 

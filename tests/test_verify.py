@@ -107,14 +107,14 @@ def _variants(h):
 
 
 @pytest.mark.parametrize("name", ["inspire", "shadow"])
-def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands, exported, bar, name):
+def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands, exported, bar, name, device):
     from cordex_warp.verify import Verifier
 
     h = hands[name]
     rp, rq, q = _variants(h)
     assert -0.002 < hand_box_clearance(h, rp[0], rq[0], q[0]) < 0.001  # the closed grasp touches the bar
     assert hand_box_clearance(h, rp[2], rq[2], q[2]) > 0.02  # moved away: clear of the bar
-    v = Verifier(h, exported[(name, "usd")], bar[1], bar[0], 3, device="cpu")  # the default (D(R,O)) protocol
+    v = Verifier(h, exported[(name, "usd")], bar[1], bar[0], 3, device=device)  # the default (D(R,O)) protocol
     r = v.run(rp, rq, q)
     assert r["displacement"].shape == (3, 6)
     assert r["stable"][0] and np.all(r["displacement"][0] < 0.02), r["displacement"][0]
@@ -126,23 +126,45 @@ def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands
     assert r["penetration"][2] == 0.0 and r["penetration"][0] < 0.01
 
 
-def test_result_of_a_grasp_does_not_depend_on_its_batch(hands, exported, bar):
+def count_graph_replays(monkeypatch) -> list:
+    """Records every ``wp.capture_launch`` (one replay of a captured graph) from here to the test's end."""
+    import warp as wp
+
+    replays, capture_launch = [], wp.capture_launch
+
+    def counted(graph, *args, **kwargs):
+        replays.append(graph)
+        return capture_launch(graph, *args, **kwargs)
+
+    monkeypatch.setattr(wp, "capture_launch", counted)
+    return replays
+
+
+def test_result_of_a_grasp_does_not_depend_on_its_batch(hands, exported, bar, device, on_cpu, monkeypatch):
     from cordex_warp.verify import Verifier, VerifyConfig
 
     h = hands["inspire"]
     rp, rq, q = _variants(h)
     cfg = VerifyConfig(**SHORT)
-    alone = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 1, cfg, "cpu").run(rp[:1], rq[:1], q[:1])
-    mixed = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 4, cfg, "cpu")
+    replays = count_graph_replays(monkeypatch)
+    alone = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 1, cfg, device).run(rp[:1], rq[:1], q[:1])
+    mixed = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 4, cfg, device)
     together = mixed.run(rp[[2, 0, 1]], rq[[2, 0, 1]], q[[2, 0, 1]])
-    for k in ("displacement", "rotation", "penetration", "finger_distance"):
-        np.testing.assert_allclose(together[k][1], alone[k][0], atol=1e-6, err_msg=k)
+
+    def grasp(r, i):
+        return {k: r[k][i] for k in ("displacement", "rotation", "penetration", "finger_distance")}
+
+    assert_same_results(grasp(together, 1), grasp(alone, 0), on_cpu, cpu_atol=1e-6)
     # a padded, shorter batch on the same model: the same numbers again
     again = mixed.run(rp[:1], rq[:1], q[:1])
-    np.testing.assert_allclose(again["displacement"][0], alone["displacement"][0], atol=1e-6)
+    assert_same_results(grasp(again, 0), grasp(alone, 0), on_cpu, keys=("displacement",), cpu_atol=1e-6)
+    # on a GPU every step replays the CUDA graph recorded at a model's first step (the second run
+    # of the same model too); the CPU steps with plain launches
+    steps = 3 * (cfg.close_steps + len(cfg.directions) * cfg.push_steps)
+    assert (len(replays) == 0) if on_cpu else (len(replays) >= steps)
 
 
-def test_functional_and_avoidance_regions_are_judged(hands, exported, bar):
+def test_functional_and_avoidance_regions_are_judged(hands, exported, bar, device, on_cpu):
     from cordex_warp.verify import Verifier, VerifyConfig
 
     h = hands["inspire"]
@@ -163,7 +185,7 @@ def test_functional_and_avoidance_regions_are_judged(hands, exported, bar):
     }
     out = {}
     for k, asset in cases.items():
-        out[k] = Verifier(h, exported[("inspire", "usd")], bar[1], asset, 1, cfg, "cpu").run(rp[:1], rq[:1], q[:1])
+        out[k] = Verifier(h, exported[("inspire", "usd")], bar[1], asset, 1, cfg, device).run(rp[:1], rq[:1], q[:1])
     assert out["clean"]["functional"][0] and not out["clean"]["avoid_contact"][0]
     assert out["clean"]["avoid_distance"][0] > 0.005
     assert out["finger_on_avoid"]["avoid_contact"][0] and not out["finger_on_avoid"]["success"][0]
@@ -172,13 +194,32 @@ def test_functional_and_avoidance_regions_are_judged(hands, exported, bar):
     assert np.all(out["clean"]["finger_distance"][0][[h.fingers.index("thumb"), h.fingers.index("index")]] <= 0.001)
     # the hand pushed 1 cm into the bar: judged by default (3 mm), reported only with max_penetration=None
     deep = rp[:1] + np.array([[0.0, -0.01, 0.0]])
-    strict = Verifier(h, exported[("inspire", "usd")], bar[1], cases["clean"], 1, cfg, "cpu").run(deep, rq[:1], q[:1])
+    strict = Verifier(h, exported[("inspire", "usd")], bar[1], cases["clean"], 1, cfg, device).run(deep, rq[:1], q[:1])
     assert strict["penetration"][0] > 0.005 and not strict["success"][0] and "penetration" in strict["failure"][0]
     lenient = Verifier(h, exported[("inspire", "usd")], bar[1], cases["clean"], 1, VerifyConfig(**SHORT, max_penetration=None),
-                       "cpu").run(deep, rq[:1], q[:1])
-    assert "penetration" not in lenient["failure"][0] and lenient["penetration"][0] == strict["penetration"][0]
+                       device).run(deep, rq[:1], q[:1])
+    assert "penetration" not in lenient["failure"][0]
+    assert_same_results(lenient, strict, on_cpu, keys=("penetration",))
     # the hand's own depth in the bar counts (analytic box oracle over the primitives' cores)
     assert strict["penetration"][0] >= -hand_box_clearance(h, deep[0], rq[0], q[0]) - 5e-4
+
+
+GPU_ATOL = {"rotation": 0.05}  # degrees; the other float results are metres: 0.1 mm
+
+
+def assert_same_results(a, b, on_cpu, keys=None, cpu_atol=0.0):
+    """Results of the same grasps from two runs: bit for bit on the CPU (``cpu_atol`` 0). On a GPU
+    the simulation's atomic adds sum in another order from run to run (floating-point addition is
+    not associative), so the numbers agree to that round-off, grown over the steps; the judgements
+    (flags, failure reasons) are the same."""
+    for k in keys or a:
+        x, y = np.asarray(a[k]), np.asarray(b[k])
+        if not np.issubdtype(x.dtype, np.floating) or (on_cpu and cpu_atol == 0):
+            np.testing.assert_array_equal(x, y, err_msg=k)
+        elif on_cpu:
+            np.testing.assert_allclose(x, y, rtol=0, atol=cpu_atol, err_msg=k)
+        else:
+            np.testing.assert_allclose(x, y, rtol=1e-3, atol=GPU_ATOL.get(k, 1e-4), err_msg=k)
 
 
 def _grasp_file(path, h, object_usd, rp, rq, q):
@@ -200,13 +241,13 @@ def _cli(*args, code=0):
     return r
 
 
-def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path):
+def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path, device, on_cpu):
     from cordex_warp.verify import VerifyConfig, load_results, verify_grasp_set
 
     h = hands["inspire"]
     gp = _grasp_file(tmp_path / "g.npz", h, bar[1], *_variants(h))
     steps = ["--close-steps", SHORT["close_steps"], "--push-steps", SHORT["push_steps"]]
-    full = json.loads(_cli("verify", gp, "--out", tmp_path / "full.npz", "--batch", 1, "--device", "cpu", *steps,
+    full = json.loads(_cli("verify", gp, "--out", tmp_path / "full.npz", "--batch", 1, "--device", device, *steps,
                            "--json").stdout)
     assert full["grasps"] == 3 and full["success"] == 1 and full["stable"] == 1 and full["simulated"] == 3
     assert full["grasps_per_s"] > 0
@@ -226,16 +267,15 @@ def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path)
 
     out = str(tmp_path / "res.npz")
     with pytest.raises(Killed):
-        verify_grasp_set(gp, out, VerifyConfig(**SHORT), device="cpu", batch=1, progress=kill_after_first)
+        verify_grasp_set(gp, out, VerifyConfig(**SHORT), device=device, batch=1, progress=kill_after_first)
     assert not os.path.exists(out) and os.listdir(out + ".parts")  # only the finished batch is kept
-    _cli("verify", gp, "--out", out, "--batch", 1, "--device", "cpu", "--push-steps", 5, code=2)  # other settings
-    s = json.loads(_cli("verify", gp, "--out", out, "--batch", 1, "--device", "cpu", *steps, "--record", "1",
+    _cli("verify", gp, "--out", out, "--batch", 1, "--device", device, "--push-steps", 5, code=2)  # other settings
+    s = json.loads(_cli("verify", gp, "--out", out, "--batch", 1, "--device", device, *steps, "--record", "1",
                         "--json").stdout)
     assert s["resumed"] == 1 and s["simulated"] == 2 and not os.path.exists(out + ".parts")
     ma, a = load_results(out)
     _, b = load_results(str(tmp_path / "full.npz"))
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert_same_results(a, b, on_cpu)
     assert ma["protocol"]["close_steps"] == SHORT["close_steps"] and ma["directions"] == ["+x", "+y", "+z", "-x", "-y", "-z"]
     assert ma["protocol"]["max_penetration"] == 0.003  # judged by default, written into the results
     assert list(a["success"]) == [True, False, False] and a["failure"][1].startswith("unstable")
@@ -253,33 +293,33 @@ def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path)
     build_view(gp, results=out)
     # a negative --max-penetration reports the penetration without judging it
     lenient = str(tmp_path / "lenient.npz")
-    _cli("verify", gp, "--out", lenient, "--batch", 3, "--device", "cpu", *steps, "--max-penetration", -1)
+    _cli("verify", gp, "--out", lenient, "--batch", 3, "--device", device, *steps, "--max-penetration", -1)
     ml, c = load_results(lenient)
     assert ml["protocol"]["max_penetration"] is None
-    np.testing.assert_array_equal(c["penetration"], a["penetration"])
+    assert_same_results(c, a, on_cpu, keys=("penetration",))
 
 
-def test_verify_bad_inputs_fail_cleanly(hands, bar, tmp_path):
+def test_verify_bad_inputs_fail_cleanly(hands, bar, tmp_path, device):
     h = hands["inspire"]
     rp, rq, q = _variants(h)
     gp = _grasp_file(tmp_path / "g.npz", h, bar[1], rp, rq, q)
-    r = _cli("verify", gp, "--out", tmp_path / "r.npz", "--hand", "shadow", "--device", "cpu", code=2)
+    r = _cli("verify", gp, "--out", tmp_path / "r.npz", "--hand", "shadow", "--device", device, code=2)
     assert "inspire" in r.output
     with np.load(gp) as z:
         d = {k: z[k] for k in z.files}
     d["root_pos"] = d["root_pos"].copy()
     d["root_pos"][1, 0] = np.nan
     np.savez(tmp_path / "nan.npz", **d)
-    assert "grasp 1" in _cli("verify", tmp_path / "nan.npz", "--out", tmp_path / "r.npz", "--device", "cpu", code=2).output
+    assert "grasp 1" in _cli("verify", tmp_path / "nan.npz", "--out", tmp_path / "r.npz", "--device", device, code=2).output
     d["root_pos"][1, 0] = 0.0
     d["q"] = np.zeros((3, 22))
     np.savez(tmp_path / "joints.npz", **d)
-    assert "joints" in _cli("verify", tmp_path / "joints.npz", "--out", tmp_path / "r.npz", "--device", "cpu", code=2).output
+    assert "joints" in _cli("verify", tmp_path / "joints.npz", "--out", tmp_path / "r.npz", "--device", device, code=2).output
     broken = tmp_path / "broken.usda"
     broken.write_text("#usda 1.0\n(this is not usd")
     bp = _grasp_file(tmp_path / "b.npz", h, str(broken), rp, rq, q)
-    assert "broken.usda" in _cli("verify", bp, "--out", tmp_path / "r.npz", "--device", "cpu", code=2).output
-    assert "out of range" in _cli("verify", gp, "--out", tmp_path / "r.npz", "--record", "7", "--device", "cpu", code=2).output
+    assert "broken.usda" in _cli("verify", bp, "--out", tmp_path / "r.npz", "--device", device, code=2).output
+    assert "out of range" in _cli("verify", gp, "--out", tmp_path / "r.npz", "--record", "7", "--device", device, code=2).output
     assert not os.path.exists(tmp_path / "r.npz")
     with pytest.raises(CordexError):
         from cordex_warp.verify import VerifyConfig
