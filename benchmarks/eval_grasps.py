@@ -106,7 +106,8 @@ def main():
             for cat in args.categories.split(","):
                 rows.append(evaluate(hn, cat, args, folder))
                 print(json.dumps(rows[-1]), flush=True)
-    cols = ["ok", "stable", "success", "opened_success", "away_success", "success_pen2", "opened_success_pen2"] + (["reference_stable", "both_stable", "agree"] if args.reference_substeps else [])
+    cols = ["ok", "stable", "success", "opened_success", "away_success", "success_pen2", "opened_success_pen2"]
+    cols += ["reference_stable", "both_stable", "agree"] if args.reference_substeps else []
     print(f"\ncommit {git_commit()}, {args.grasps} grasps per category, {args.iterations} iterations, oversample {args.oversample or 'default'}")
     print(f"{'hand':8s} {'category':13s} " + " ".join(f"{c:>14s}" for c in cols))
     for r in rows:

@@ -25,11 +25,11 @@ import warp as wp
 from .config import setting, validate
 from .errors import CordexError
 from .geometry import ObjectBatch
+from .grasps import ARRAYS as GRASP_ARRAYS
 from .hands.model import SEGMENTS
 from .kernels.fk import HandArrays, full_joint_q
 from .kernels.losses import TERMS, EnergyData, EnergyModel, energy_and_gradient, energy_data, grasp_energy, grasp_metrics
 from .kernels.optimize import _accept, _resample, _step_q, _step_quat, _step_vec3, _tick
-from .grasps import ARRAYS as GRASP_ARRAYS
 from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_between, xyzw_to_wxyz
 
 # Measured on every category's default object, both hands, 24 grasps each (CPU, 300 iterations):
@@ -146,10 +146,7 @@ class Adapter:
         self.hand, self.assets, self.contact_sets = hand, list(assets), list(contact_sets)
         self.cfg = config or AdaptConfig()
         self.device = wp.get_device(device)
-        for k in self.cfg.weights:
-            if k not in TERMS:
-                raise CordexError(f"weight '{k}'", f"unknown energy term (terms: {', '.join(TERMS)})")
-        self.weights = {**DEFAULT_WEIGHTS, **self.cfg.weights}
+        self.weights = {**DEFAULT_WEIGHTS, **self.cfg.weights}  # AdaptConfig checked the names
         self.hand_arrays = HandArrays.from_model(hand, self.device)
         self.objects = ObjectBatch.from_assets(self.assets, self.device, self.cfg.num_samples, self.cfg.seed)
         pos, nrm, cdf, count, cs, ci = _candidate_tables(hand, self.contact_sets, [a.name for a in self.assets], self.cfg.contact_segments)
@@ -301,7 +298,8 @@ class Adapter:
             wp.launch(_step_vec3, dim=n, inputs=[*sched, it, d.fk.root_pos, g_old[0], ema[0]], device=dev)
             wp.launch(_step_quat, dim=n, inputs=[*sched, it, d.fk.root_quat, g_old[1], ema[1]], device=dev)
             wp.launch(_step_q, dim=(n, self.hand.dof), inputs=[*sched, it, m.lower, m.upper, d.fk.q, g_old[2], ema[2]], device=dev)
-            wp.launch(_resample, dim=(n, m.num_fingers), inputs=[cfg.seed, cfg.switch_prob, max(1, int(cfg.switch_until * cfg.iterations)), self.cand_start, self.cand_idx,
+            switch_until = max(1, int(cfg.switch_until * cfg.iterations))
+            wp.launch(_resample, dim=(n, m.num_fingers), inputs=[cfg.seed, cfg.switch_prob, switch_until, self.cand_start, self.cand_idx,
                                                                  self.obj_cdf, self.obj_count, it, d.grasp_object],
                       outputs=[d.hand_sel, d.obj_sel], device=dev)
             energy_and_grad()

@@ -12,7 +12,8 @@ hashes of its inputs and outputs, its summary, seconds, device).
 :func:`run_stage` reuses a recorded shard when its arguments and the hashes of its inputs are
 unchanged and its outputs are intact; it redoes one whose inputs changed or whose outputs are gone;
 it refuses a stage run with other settings (``restart`` to redo it) and outputs changed behind its
-back (an error naming the file: nothing is silently trusted or overwritten). Every output is written atomically and recorded only once whole, so ``kill -9`` at any
+back (an error naming the file: nothing is silently trusted or overwritten). Every output is
+written atomically and recorded only once whole, so ``kill -9`` at any
 moment and a re-run give the bytes of an uninterrupted run. One process works in a root at a time
 (:class:`RootLock`).
 

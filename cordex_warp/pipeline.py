@@ -345,15 +345,17 @@ def _summarise(run: RunDir, s: RunSettings, results: dict, summary: dict) -> dic
     rows = []
     if "adapt" in results:
         for h in s.run.hands:
-            per = {}
-            for key, summ in results["adapt"].summaries.items():
-                if key.startswith(f"{h}/"):
-                    per.update(summ["objects"])
-            med = lambda k: float(np.median([v[k] for v in per.values() if v.get(k) is not None])) if per else None  # noqa: E731
+            mine = [summ for key, summ in results["adapt"].summaries.items() if key.startswith(f"{h}/")]
+            per = {oid: v for summ in mine for oid, v in summ["objects"].items()}
+
+            def med(k, per=per):
+                vals = [v[k] for v in per.values() if v.get(k) is not None]
+                return float(np.median(vals)) if vals else None
+
             row = {"hand": h, "grasps": int(sum(v["grasps"] for v in per.values())), "contact_distance_mm": med("contact_distance_mm"),
                    "target_distance_mm": med("target_distance_mm"), "penetration_mm": med("penetration_mm"),
                    "within_2mm_and_1mm": float(np.mean([v["within_2mm_and_1mm"] for v in per.values()])) if per else None,
-                   "seconds": round(sum(summ["seconds"] for key, summ in results["adapt"].summaries.items() if key.startswith(f"{h}/")), 2)}
+                   "seconds": round(sum(summ["seconds"] for summ in mine), 2)}
             if "verify" in results:
                 vs = [v for key, v in results["verify"].summaries.items() if key.startswith(f"{h}/")]
                 row["verify"] = {k: int(sum(v[k] for v in vs)) for k in ("grasps", "stable", "functional", "avoid_contact", "success", "ejected")}

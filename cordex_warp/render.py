@@ -25,8 +25,8 @@ import warp as wp
 from .config import Choice, setting, validate
 from .errors import CordexError
 from .geometry import object_mesh
-from .npz_io import atomic_savez
 from .kernels.raycast import _backproject, _depth_noise, _raycast, _sample_valid
+from .npz_io import atomic_savez
 from .transforms import mat_to_quat, wxyz_to_xyzw
 
 DATASET_FORMAT, DATASET_VERSION = "cordex-renders", 2  # 2: shards of one object each, keyed by object id

@@ -68,7 +68,7 @@ def assign_split(objects: list[tuple[str, str]], cfg: SplitConfig) -> dict[str, 
     for oid, cat in objects:
         by_cat.setdefault(cat, []).append(oid)
     out = {}
-    for cat, ids in sorted(by_cat.items()):
+    for _, ids in sorted(by_cat.items()):
         order = sorted(ids, key=lambda i: hashlib.sha256(f"{cfg.seed}:{i}".encode()).hexdigest())
         n = len(order)
         n_test = int(round(cfg.test_fraction * n))

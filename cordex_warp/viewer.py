@@ -304,9 +304,8 @@ class SceneView:
         """A self-contained page: meshcat's viewer script inlined, the commands embedded. With
         ``panel`` (default: when page_groups is not empty) it opens on one group and one grasp, the
         camera framing that group, with a control panel to step through groups and grasps."""
-        import umsgpack
-
         import meshcat
+        import umsgpack
 
         groups = self.page_groups()
         if panel and not groups:

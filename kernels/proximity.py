@@ -5,7 +5,8 @@ group per finger, and the whole hand) to sets of object surface samples (functio
 avoidance region, whole surface), with exact signed distances to capsules, boxes, spheres and
 cylinders. The verification stage reads these to decide functionality, avoidance contact and
 penetration; and, for the adaptation stage, the clearance to an object mesh of what each
-actuator moves and a closing step that advances every actuator whose links do not yet touch. All poses are Newton body transforms (``wp.transform``: position, quaternion xyzw).
+actuator moves and a closing step that advances every actuator whose links do not yet touch. All poses are Newton body
+transforms (``wp.transform``: position, quaternion xyzw).
 """
 
 from __future__ import annotations

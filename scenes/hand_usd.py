@@ -23,7 +23,8 @@ import numpy as np
 from ..errors import CordexError
 from ..hands.model import SEGMENTS, Geom, HandModel, Joint, Link, PointSet
 from ..transforms import Pose, rotation_between
-from .usd_io import SCHEMA_VERSION, _pxr, author_inertia, prim_name as _prim_name, default_prim, get_array, get_attr, new_stage, open_stage, save_stage, set_attr
+from .usd_io import SCHEMA_VERSION, _pxr, author_inertia, default_prim, get_array, get_attr, new_stage, open_stage, save_stage, set_attr
+from .usd_io import prim_name as _prim_name
 
 _KINDS = {"fingertip": "fingertips", "contact": "contacts", "aux": "aux", "sphere": "spheres"}
 DRIVE_KP = 5.0  # N m / rad, default joint drive (verification overrides it)

@@ -18,7 +18,8 @@ import numpy as np
 
 from ..errors import CordexError
 from ..objects.asset import ObjectAsset
-from .usd_io import SCHEMA_VERSION, _pxr, author_inertia, prim_name as _prim_name, default_prim, get_attr, new_stage, open_stage, save_stage, set_attr
+from .usd_io import SCHEMA_VERSION, _pxr, author_inertia, default_prim, get_attr, new_stage, open_stage, save_stage, set_attr
+from .usd_io import prim_name as _prim_name
 
 REGION_FAMILY = "cordex:region"
 

@@ -221,9 +221,9 @@ def test_adapt_bad_inputs(tmp_path, drill, device):
     with pytest.raises(CordexError, match="NaN"):
         adapt_files("inspire", [obj], [str(tmp_path / "nan.json")], 2, out, device, cfg)
     # a finger the hand does not have
-    from cordex_warp.hands import load_hand
-
     from test_hands import TWO_FINGER_ANN, TWO_FINGER_URDF
+
+    from cordex_warp.hands import load_hand
 
     (tmp_path / "gripper.urdf").write_text(TWO_FINGER_URDF)
     (tmp_path / "gripper.cordex.json").write_text(json.dumps(TWO_FINGER_ANN))

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 import warp as wp
-
 from conftest import random_grasps
+
 from cordex_warp.errors import CordexError
 from cordex_warp.hands import export_hand, load_hand
 from cordex_warp.kernels.fk import FKData, HandArrays, fk, forward_kinematics

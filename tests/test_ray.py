@@ -14,7 +14,6 @@ from test_rundir import ARGS, artefacts, cordex  # noqa: E402  (the small run of
 
 from cordex_warp.jobs import make_executor  # noqa: E402
 
-
 # no calls out: Ray's usage statistics off, and its start-up probes sent to a closed loopback port
 QUIET = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_USAGE_STATS_REPORT_URL": "http://127.0.0.1:9/",
          **{k: "http://127.0.0.1:9" for k in ("http_proxy", "https_proxy", "HTTP_PROXY", "HTTPS_PROXY")},

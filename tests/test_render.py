@@ -11,7 +11,18 @@ from trimesh.ray.ray_triangle import RayMeshIntersector
 from cordex_warp.errors import CordexError
 from cordex_warp.objects import generate_object
 from cordex_warp.objects.asset import ObjectAsset
-from cordex_warp.render import DepthNoise, RenderConfig, RenderDataset, Renderer, ViewBatch, intrinsics_from_fov, look_at, project, render_dataset, sphere_views
+from cordex_warp.render import (
+    DepthNoise,
+    RenderConfig,
+    RenderDataset,
+    Renderer,
+    ViewBatch,
+    intrinsics_from_fov,
+    look_at,
+    project,
+    render_dataset,
+    sphere_views,
+)
 from cordex_warp.scenes.object_usd import write_object_usd
 from cordex_warp.transforms import quat_to_mat
 

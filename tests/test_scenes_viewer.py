@@ -225,7 +225,8 @@ def test_page_of_groups_opens_on_one_object_and_one_grasp_framed_by_the_camera(t
         v.add_grasps(h, pos, np.tile([1.0, 0, 0, 0], (3, 1)), np.tile(h.open_pose, (3, 1)), ok=[True, False, True], labels=labels)
     v.end_group()
     assert [g.num_grasps for g in v.groups] == [3, 3]
-    assert v.groups[0].grasp_labels[1] == "failed: unstable" and v.groups[1].grasp_labels == ["grasp 0: verified", "grasp 1: failed", "grasp 2: verified"]
+    assert v.groups[0].grasp_labels[1] == "failed: unstable"
+    assert v.groups[1].grasp_labels == ["grasp 0: verified", "grasp 1: failed", "grasp 2: verified"]
     for g, a in zip(v.groups, objs):
         c, r = _bounding_sphere(a.vertices)
         np.testing.assert_allclose(g.center, c, atol=1e-12)

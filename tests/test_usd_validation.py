@@ -139,7 +139,7 @@ def test_hand_links_author_both_inertia_attributes_and_stay_deterministic(writte
         stage = Usd.Stage.Open(path)
         bodies = [p for p in stage.Traverse() if p.HasAPI(UsdPhysics.RigidBodyAPI)]
         assert len(bodies) == hands[name].num_links
-        for i, p in enumerate(bodies):
+        for p in bodies:
             m = UsdPhysics.MassAPI(p)
             assert m.GetDiagonalInertiaAttr().HasAuthoredValue() and m.GetPrincipalAxesAttr().HasAuthoredValue()
             assert m.GetPrincipalAxesAttr().Get() == Gf.Quatf(1, 0, 0, 0)  # link_inertia is already diagonal

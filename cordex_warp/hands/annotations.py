@@ -27,7 +27,6 @@ its origin to the tip), at the radius of the link's collision shape (or ``radius
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from ..errors import CordexError, read_versioned_json

@@ -17,7 +17,6 @@ from .asset import GENERATOR_VERSION, ObjectAsset, generate_object, object_name,
 from .categories import CATEGORIES, parameter_ranges
 from .importer import import_mesh
 
-
 Category = Choice("Category", [(c.upper(), c) for c in CATEGORIES])
 
 
@@ -93,5 +92,6 @@ def generate_batch(category: str, count: int, seed: int, out: str, start: int = 
              **res.summaries[s.key]} for s in job.shards]
 
 
-__all__ = ["CATEGORIES", "Category", "ObjectsConfig", "generate_job", "GENERATOR_VERSION", "ObjectAsset", "generate_object", "generate_batch", "import_mesh",
+__all__ = ["CATEGORIES", "Category", "ObjectsConfig", "generate_job", "GENERATOR_VERSION", "ObjectAsset", "generate_object",
+           "generate_batch", "import_mesh",
            "object_name", "parameter_ranges", "resolve_category"]
