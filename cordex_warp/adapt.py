@@ -47,7 +47,7 @@ class AdaptConfig:
     """Settings of the Adapt stage (``--set adapt.KEY=VALUE``)."""
 
     SECTION: ClassVar[str] = "adapt"
-    num: int = setting(4, min=1, help="grasps returned per object")
+    num: int = setting(4, min=1, max=65536, help="grasps returned per object")
     iterations: int = setting(300, min=0, help="optimiser iterations")
     oversample: int = setting(2, min=1, max=64, help="optimise this many times --num grasps per object and keep --num: "
                               "those whose fingers with targets touch without interpenetrating first, then the lowest energy")
@@ -64,7 +64,7 @@ class AdaptConfig:
     contact_segments: tuple = setting(("middle", "distal"), items=None, cli=False,
                                       help="links whose candidate points a finger may contact with (middle, distal)")
     switch_until: float = setting(0.75, min=0, max=1, cli=False, help="fraction of the iterations after which candidates stay fixed")
-    init_close: tuple = setting((0.0, 0.5), cli=False, help="pre-shapes: the open pose closed by a fraction in this range")
+    init_close: tuple[float, ...] = setting((0.0, 0.5), cli=False, help="pre-shapes: the open pose closed by a fraction in this range")
     init_offset: float = setting(0.02, min=0, cli=False, help="metres: normal offset of the second correspondence of each pad")
     init_lift: float = setting(0.005, min=0, cli=False, help="metres: the start is lifted this far off the surface")
     joint_jitter: float = setting(0.1, min=0, cli=False, help="radians: noise on the pre-shape's joints")
@@ -625,7 +625,7 @@ def adapt_files(hand_name: str, object_paths: list[str], contact_paths: list[str
 
     from .grasps import GraspSet
     from .hands import BUILTIN, export_hand, load_hand
-    from .jobs import Ledger, run_stage
+    from .jobs import Ledger, removed_if_nothing_done, run_stage
     from .warp_setup import init_warp
 
     cfg = config or AdaptConfig()
@@ -644,16 +644,26 @@ def adapt_files(hand_name: str, object_paths: list[str], contact_paths: list[str
             raise CordexError(p, "no such file")
     device = init_warp(device)
     hand = load_hand(hand_name, annotations)
+    from .contacts import ContactSet
     from .scenes.object_usd import read_object_usd
 
-    ids = [read_object_usd(p).name for p in object_paths]
+    assets = [read_object_usd(p) for p in object_paths]
+    ids = [a.name for a in assets]
     dup = sorted({i for i in ids if ids.count(i) > 1})
     if dup:
         raise CordexError("--object", f"object '{dup[0]}' is given twice")
+    for a, cp in zip(assets, contact_paths):  # every input checked before any work (the shard checks them again)
+        cs = ContactSet.load(cp)
+        cs.validate(cp, a)
+        if cs.object_name and cs.object_name != a.name:
+            raise CordexError(cp, f"contacts are for object '{cs.object_name}', not '{a.name}'")
+        bad = [f for f in cs.fingers if f not in hand.fingers]
+        if bad:
+            raise CordexError(cp, f"finger '{bad[0]}' is not a finger of hand '{hand.name}' ({', '.join(hand.fingers)})")
     parts = out + ".parts"
     led = Ledger.read(parts, "job.json", "cordex-adapt-job", 1, "adaptation job")
     t0 = time.time()
-    with led.lock():
+    with removed_if_nothing_done(led), led.lock():
         if restart:
             led.forget("adapt")
         hand_file = None

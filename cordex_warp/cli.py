@@ -50,10 +50,10 @@ class _Group(click.Group):
             rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except click.exceptions.UsageError as e:
             where = f" (see `{e.ctx.command_path} --help`)" if e.ctx is not None else ""
-            click.echo(f"error: {e.format_message()}{where}", err=True)
+            click.echo(f"error: {_one_line(e.format_message())}{where}", err=True)
             rv = 2
         except click.exceptions.ClickException as e:
-            click.echo(f"error: {e.format_message()}", err=True)
+            click.echo(f"error: {_one_line(e.format_message())}", err=True)
             rv = e.exit_code
         except click.exceptions.Abort:
             click.echo("error: aborted", err=True)
@@ -61,6 +61,14 @@ class _Group(click.Group):
         if not standalone_mode:
             return rv
         sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _warn(message: str):
+    click.echo(f"warning: {message}", err=True)
+
+
+def _one_line(text: str) -> str:
+    return " ".join(part.strip() for part in str(text).splitlines() if part.strip())
 
 
 json_option = click.option("--json", "as_json", is_flag=True, help="Print a machine-readable JSON summary.")
@@ -315,6 +323,7 @@ def hands_export(name, fmt, out, annotations, as_json):
     """Export a hand as USD, URDF or MJCF (URDF/MJCF get a .cordex.json annotation file beside them)."""
     from .hands import export_hand, load_hand
 
+    check_output(out, "file", {"usd": (".usda", ".usd", ".usdc"), "urdf": (".urdf",), "mjcf": (".xml", ".mjcf")}[fmt])
     written = export_hand(load_hand(name, annotations), fmt, out)
     _emit(as_json, {"hand": name, "format": fmt, "written": written}, "wrote " + ", ".join(written))
 
@@ -396,6 +405,7 @@ def objects_import(mesh, category, functional, avoid, out, units, name, fingers,
     from .objects import import_mesh
     from .scenes.object_usd import write_object_usd
 
+    check_output(out, "file", (".usda", ".usd", ".usdc"))
     asset = import_mesh(mesh, category, list(functional), list(avoid), units=units, name=name,
                         fingers=fingers.split(",") if fingers else None, collision=collision)
     write_object_usd(asset, out)
@@ -444,7 +454,7 @@ def contacts_from_regions(object_usd, out, sets, as_json, **opts):
     from .scenes.object_usd import read_object_usd
 
     cfg = _config(ContactsConfig, opts, sets)
-    check_output(out, "file", (".json",))
+    check_output(out, "file", (".json",), inputs=(object_usd,))
     cs = from_regions(read_object_usd(object_usd), object_usd, k=cfg.k, seed=cfg.seed, samples=cfg.samples, spacing=cfg.spacing)
     cs.save(out)
     s = {"out": out, "object": cs.object_name, "fingers": {f: len(c["confidence"]) for f, c in cs.fingers.items()}}
@@ -477,7 +487,7 @@ def adapt_cmd(hand, objects, contacts, sets, device, annotations, out, restart, 
     from .jobs import make_executor
 
     cfg = _config(AdaptConfig, opts, sets)
-    check_output(out, "file", (".npz",))
+    check_output(out, "file", (".npz",), inputs=(*objects, *contacts))
     with _quiet_stdout():
         s = adapt_files(hand, list(objects), list(contacts), None, out, device=device, config=cfg, annotations=annotations,
                         executor=make_executor(executor, address), progress=_progress(as_json), restart=restart)
@@ -508,10 +518,11 @@ def _verify_options(fn):
 @device_option
 @click.option("--hand", default=None, help="Hand (built-in name or file); must be the grasp set's hand.")
 @click.option("--record", default=None, help="Grasp indices to record for playback, comma-separated.")
+@click.option("--clamp", is_flag=True, help="Clamp joint values outside the hand's limits (with a warning) instead of refusing.")
 @restart_option
 @executor_options
 @json_option
-def verify_cmd(grasps, out, sets, device, hand, record, restart, executor, address, as_json, **opts):
+def verify_cmd(grasps, out, sets, device, hand, record, clamp, restart, executor, address, as_json, **opts):
     """Verify a grasp set in a batched Newton simulation: six pushes, functional and avoidance checks."""
     from .jobs import make_executor
     from .verify import VerifyConfig, verify_grasp_set
@@ -521,10 +532,10 @@ def verify_cmd(grasps, out, sets, device, hand, record, restart, executor, addre
     except ValueError:
         raise CordexError(f"--record {record}", "expected comma-separated grasp indices") from None
     cfg = _config(VerifyConfig, opts, sets)
-    check_output(out, "file", (".npz",))
+    check_output(out, "file", (".npz",), inputs=(grasps,))
     with _quiet_stdout():
         s = verify_grasp_set(grasps, out, cfg, device=device, hand=hand, record=rec, restart=restart,
-                             progress=_progress(as_json), executor=make_executor(executor, address))
+                             progress=_progress(as_json), executor=make_executor(executor, address), clamp=clamp, warn=_warn)
     lines = [f"verified {s['grasps']} grasps into {out}: {s['success']} succeed (stable {s['stable']}, functional "
              f"{s['functional']}, avoidance contact {s['avoid_contact']}); {s['grasps_per_s']} grasps/s on {s['device']}"]
     if s["ejected"]:
@@ -595,7 +606,8 @@ def export_usd_cmd(hand, object_usd, grasps, index, all_, contacts, clamp, no_ca
     from .scenes.grasp_scene import write_scene_of_grasp
     from .scenes.object_usd import read_object_usd
 
-    check_output(out, "folder" if all_ else "file", () if all_ else (".usda", ".usd", ".usdc"))
+    check_output(out, "folder" if all_ else "file", () if all_ else (".usda", ".usd", ".usdc"),
+                 inputs=(object_usd, grasps, hand, contacts))
     h = load_hand(hand)
     asset = read_object_usd(object_usd)
     gs = GraspSet.load(grasps)
@@ -616,26 +628,20 @@ def export_usd_cmd(hand, object_usd, grasps, index, all_, contacts, clamp, no_ca
             raise CordexError(f"--index {i}", f"not a grasp of '{asset.name}' (its grasps: {', '.join(map(str, mine[:12]))}"
                                               f"{' ...' if len(mine) > 12 else ''})")
         picks = np.array([i])
-    over = np.maximum(np.maximum(arr["q"][picks] - h.upper, h.lower - arr["q"][picks]), 0).max(1)
-    if np.any(over > 1e-6):
-        bad = int(picks[np.argmax(over)])
-        if not clamp:
-            raise CordexError(f"{grasps} grasp {bad}", f"joint values up to {np.degrees(over.max()):.1f} degrees outside the "
-                                                        f"limits of hand '{h.name}' (--clamp to clamp them)")
-        click.echo(f"warning: clamped joint values of {int(np.sum(over > 1e-6))} grasp(s) to the limits of '{h.name}'", err=True)
-        arr["q"] = np.clip(arr["q"], h.lower, h.upper)
-        arr["q_full"] = h.full_q(arr["q"])
+    checked = gs.select(picks).within_limits(h, grasps, clamp, _warn)  # the exported grasps, within limits
+    arr = {k: np.array(v) for k, v in arr.items()}
+    arr["q"][picks], arr["q_full"][picks] = checked.arrays["q"], checked.arrays["q_full"]
     arr["root_quat"] = arr["root_quat"] / np.linalg.norm(arr["root_quat"], axis=1, keepdims=True)
+    markers = None
+    if contacts:
+        cs = ContactSet.load(contacts)
+        markers = {f"candidates_{f}": (c["position"], (0.95, 0.6, 0.1)) for f, c in cs.fingers.items()}
     folder = out if all_ else os.path.dirname(os.path.abspath(out))
     hand_usd = hand
     if not os.path.isfile(hand):
         hand_usd = os.path.join(folder, f"{h.name}.usda")
         if not os.path.exists(hand_usd):
             export_hand(h, "usd", hand_usd)
-    markers = None
-    if contacts:
-        cs = ContactSet.load(contacts)
-        markers = {f"candidates_{f}": (c["position"], (0.95, 0.6, 0.1)) for f, c in cs.fingers.items()}
     written = []
     for i in picks:
         path = os.path.join(out, f"grasp_{i:04d}.usda") if all_ else out
@@ -656,8 +662,9 @@ def export_usd_cmd(hand, object_usd, grasps, index, all_, contacts, clamp, no_ca
 @click.option("--html", default=None, help="Write a self-contained static page instead of starting a server.")
 @click.option("--host", default="127.0.0.1", show_default=True, help="Address the meshcat server binds to.")
 @click.option("--port", type=click.IntRange(1, 65535), default=None)
+@click.option("--clamp", is_flag=True, help="Clamp joint values outside the hand's limits (with a warning) instead of refusing.")
 @json_option
-def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, host, port, as_json):
+def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, host, port, clamp, as_json):
     """Show an object, a grasp set, a grasp scene or a recording in meshcat (browser).
 
     TARGET is an object or scene USD, a grasp set (.npz) or a recording (.npz).
@@ -667,8 +674,8 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
     from .viewer import build_view
 
     if html:
-        check_output(html, "file", (".html", ".htm"))
-    view = build_view(target, grasps, contacts, results, recording, list(indices) or None, hand)
+        check_output(html, "file", (".html", ".htm"), inputs=(target, grasps, contacts, results, recording))
+    view = build_view(target, grasps, contacts, results, recording, list(indices) or None, hand, clamp, _warn)
     if html:
         view.write_html(html)
         _emit(as_json, {"html": html, "commands": len(view.commands)}, f"wrote {html}")
@@ -677,9 +684,11 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, stop)  # the server ends with us (atexit) on SIGTERM too, not only Ctrl-C
-    vis, url = view.show_live(host, port)
-    _emit(as_json, {"url": url, "commands": len(view.commands)}, f"meshcat viewer at {url} (Ctrl-C to quit)")
     try:
+        with _quiet_stdout():  # meshcat prints its own URL line
+            vis, url = view.show_live(host, port)
+        _emit(as_json, {"url": url, "commands": len(view.commands)}, f"meshcat viewer at {url} (Ctrl-C to quit)")
+        sys.stdout.flush()  # the URL now, also through a pipe
         while True:
             time.sleep(1)
     except KeyboardInterrupt:

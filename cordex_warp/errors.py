@@ -23,8 +23,8 @@ def read_versioned_json(path: str, fmt: str, version: int, what: str) -> dict:
     try:
         with open(path) as f:
             d = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise CordexError(path, f"cannot read {what}: {e}") from None
+    except (OSError, ValueError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise CordexError(path, f"cannot read {what}: {str(e).splitlines()[0][:160]}") from None
     if not isinstance(d, dict) or d.get("format") != fmt:
         raise CordexError(path, f"not a {what} (need \"format\": \"{fmt}\")")
     try:
@@ -36,13 +36,16 @@ def read_versioned_json(path: str, fmt: str, version: int, what: str) -> dict:
     return d
 
 
-def check_output(path: str, kind: str = "file", exts: tuple = ()) -> str:
+def check_output(path: str, kind: str = "file", exts: tuple = (), inputs=()) -> str:
     """Refuse an output path that cannot be written as asked, before any work starts: a file
     where a folder is wanted or the other way round, a parent that is a file, a wrong extension,
-    a folder without write permission. Returns the path."""
+    a folder without write permission, one of the command's ``inputs``. Returns the path."""
     import os
 
     p = os.path.abspath(path)
+    for i in inputs:
+        if i and os.path.exists(i) and os.path.exists(p) and os.path.samefile(i, p):
+            raise CordexError(path, "is also an input of this command; write the output elsewhere")
     if exts and kind == "file" and not p.endswith(tuple(exts)):
         raise CordexError(path, f"the output must end in {' or '.join(exts)}")
     if kind == "file" and os.path.isdir(p):

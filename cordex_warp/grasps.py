@@ -134,6 +134,25 @@ class GraspSet:
         meta = dict(sets[0].meta, objects=objects, contacts=contacts)
         return GraspSet(meta, {k: np.concatenate(v) for k, v in arrays.items()})
 
+    def within_limits(self, hand, where: str, clamp: bool = False, warn=None) -> "GraspSet":
+        """This set if every actuated joint is within ``hand``'s limits (1e-6 rad); else, with
+        ``clamp``, a copy clamped to them (``warn`` told how many grasps), or an error naming the
+        first grasp outside them."""
+        q = self.arrays["q"]
+        over = np.maximum(np.maximum(q - hand.upper, hand.lower - q), 0).max(1) if len(q) else np.zeros(0)
+        if not np.any(over > 1e-6):
+            return self
+        if not clamp:
+            bad = int(np.argmax(over))
+            raise CordexError(f"{where} grasp {bad}", f"joint values up to {np.degrees(over.max()):.1f} degrees outside the limits "
+                                                      f"of hand '{hand.name}' (--clamp to clamp them)")
+        if warn is not None:
+            warn(f"clamped the joints of {int(np.sum(over > 1e-6))} grasp(s) to the limits of hand '{hand.name}'")
+        arrays = dict(self.arrays)
+        arrays["q"] = np.clip(q, hand.lower, hand.upper)
+        arrays["q_full"] = hand.full_q(arrays["q"])
+        return GraspSet(self.meta, arrays)
+
     def save(self, path: str):
         if not path.endswith(".npz"):
             raise CordexError(path, "grasp sets are .npz files")
@@ -154,6 +173,10 @@ class GraspSet:
         """A grasp set, checked: joint count against its hand's actuated joints, finite poses and
         joints, unit-norm-able quaternions, object indices in range."""
         meta, arrays = load_npz_with_meta(path, ARRAYS, FORMAT, VERSION, "grasp set")
+        n = len(arrays["root_pos"])
+        for k in ARRAYS:
+            if np.ndim(arrays[k]) == 0 or len(arrays[k]) != n:
+                raise CordexError(path, f"array '{k}' has {np.shape(arrays[k])[:1] or 'no'} rows, expected {n}")
         folder = os.path.dirname(os.path.abspath(path))
         for o in meta.get("objects", []):
             o["path"] = _absolute(o.get("path"), folder)

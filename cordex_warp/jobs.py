@@ -26,9 +26,11 @@ task whose worker dies is retried without anything lost or recorded twice).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import sys
 import time
@@ -245,6 +247,19 @@ class Ledger:
         path = self.journal_path(name)
         if os.path.exists(path):
             os.remove(path)
+
+
+@contextlib.contextmanager
+def removed_if_nothing_done(ledger: "Ledger"):
+    """A job root that this call creates is removed again if the call fails before any shard of
+    any stage is recorded (nothing to resume: a failed command leaves nothing behind)."""
+    existed = os.path.exists(ledger.root)
+    try:
+        yield
+    except BaseException:
+        if not existed and not any(ledger.shard_records(name) for name in ledger.data["stages"]):
+            shutil.rmtree(ledger.root, ignore_errors=True)
+        raise
 
 
 def read_manifest(path: str, fmt: str, version: int, what: str) -> dict:

@@ -277,18 +277,23 @@ def run_pipeline(out: str, settings: RunSettings | None = None, device=None, exe
     t0 = time.time()
     summary: dict = {"out": out, "device": str(device), "stages": {}}
     hint = "rerun with --from {stage} to redo that stage and what depends on it, or --restart to redo the whole run"
-    with run.lock():
-        if restart:
-            run.forget_stages(list(run.stage_names()))
+    from .jobs import check_settings, removed_if_nothing_done
+    from .objects import generate_job
+
+    with removed_if_nothing_done(run.ledger), run.lock():
+        redo = list(run.stage_names()) if restart else \
+            [n for n in downstream(from_stage) if n in run.data["stages"]] if from_stage is not None else []
+        enabled = _enabled(s)
+        planned = [_hands_job(s), generate_job(s.objects)] + [j for n, j in _object_jobs(run, s).items() if n in enabled]
+        for job in planned:  # every stage's settings before anything is written
+            if job.name not in redo:
+                check_settings(run.ledger, job, hint.replace("{stage}", job.name))
+        run.forget_stages(redo)
+        if restart or from_stage == "objects":
             run.data["objects"] = {}
-        elif from_stage is not None:
-            run.forget_stages([n for n in downstream(from_stage) if n in run.data["stages"]])
-            if from_stage == "objects":
-                run.data["objects"] = {}
         run.data["settings"] = s.to_dict()
         run.data["hands"] = {h: {"path": f"hands/{h}.usda", "source": "builtin"} for h in s.run.hands}
         run.save()
-        enabled = _enabled(s)
 
         def stage(job, subset_ok=False):
             r = run_stage(run.ledger, job, executor, device, progress, redo_hint=hint, subset_ok=subset_ok)
@@ -297,8 +302,6 @@ def run_pipeline(out: str, settings: RunSettings | None = None, device=None, exe
             return r
 
         hands = stage(_hands_job(s))
-        from .objects import generate_job
-
         objects = stage(generate_job(s.objects, lambda c: os.path.join("objects", c)))
         recs = run.ledger.shard_records("objects")
         reg = {}

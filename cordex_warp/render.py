@@ -434,7 +434,7 @@ def render_dataset(objects: list[str], out: str, config: RenderConfig | None = N
     where it stopped, a run with other settings is refused unless ``restart``. Read it with
     :class:`RenderDataset` (NumPy) or :class:`cordex_warp.training.data.RenderViews` (torch).
     """
-    from .jobs import Ledger, run_stage
+    from .jobs import Ledger, removed_if_nothing_done, run_stage
     from .scenes.object_usd import read_object_usd
     from .warp_setup import init_warp
 
@@ -450,7 +450,7 @@ def render_dataset(objects: list[str], out: str, config: RenderConfig | None = N
     if dup:
         raise CordexError("--object", f"object '{dup[0]}' is given twice")
     led = Ledger.read(out, "job.json", "cordex-render-job", 1, "render job")
-    with led.lock():
+    with removed_if_nothing_done(led), led.lock():
         if restart:
             led.forget("render")
         objs = [{"id": i, "object": os.path.relpath(os.path.abspath(p), led.root)} for i, p in zip(ids, objects)]

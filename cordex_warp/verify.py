@@ -633,8 +633,8 @@ def verify_shard(ctx, shard, settings) -> dict:
     cfg = from_dict(VerifyConfig, settings["verify"], "verify settings")
     device = init_warp(ctx.device)
     gpath = ctx.path(a["grasps"])
-    gs = GraspSet.load(gpath)
     hand = load_hand(a["hand"]) if a.get("hand") else load_hand(ctx.path(a["hand_file"]))
+    gs = GraspSet.load(gpath).within_limits(hand, gpath, a.get("clamp", False))
     asset = read_object_usd(ctx.path(a["object"]))
     idx = np.asarray(a["indices"], np.int64)
     batch = int(a["batch"])
@@ -672,7 +672,7 @@ def verify_job(cfg: VerifyConfig, shards: list) -> "StageJob":  # noqa: F821
 
 def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None, device=None, batch: int | None = None,
                      hand: str | None = None, record: list[int] | None = None, restart: bool = False,
-                     progress=None, executor=None) -> dict:
+                     progress=None, executor=None, clamp: bool = False, warn=None) -> dict:
     """Verify every grasp of a grasp set into the results file ``out`` (.npz), resumably.
 
     Finished batches (one object each) are kept in ``<out>.parts/`` (each written atomically and
@@ -684,7 +684,7 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
 
     from .grasps import GraspSet
     from .hands import export_hand
-    from .jobs import Ledger, Shard, run_stage
+    from .jobs import Ledger, Shard, check_settings, removed_if_nothing_done, run_stage
     from .npz_io import sha256_file
     from .scenes.object_usd import read_object_usd
     from .warp_setup import init_warp
@@ -707,6 +707,7 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
     n = len(gs)
     if n == 0:
         raise CordexError(grasps_path, "holds no grasps")
+    gs.within_limits(h, grasps_path, clamp, warn)  # refused here; with clamp, each shard clamps what it reads
     oi = arr["object_index"].astype(np.int64)
     objects = gs.meta["objects"]
     paths = check_grasp_objects(gs, grasps_path, {objects[o]["id"] for o in np.unique(oi)})
@@ -721,14 +722,13 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
     led = Ledger.read(parts, "job.json", "cordex-verify-job", 1, "verification job")
     rec_dir = os.path.splitext(out)[0] + ".recordings"
     t0 = time.perf_counter()
-    with led.lock():
+    with removed_if_nothing_done(led), led.lock():
         if restart:
             led.forget("verify")
         hand_usd = hand_file if hand_file and hand_file.endswith((".usd", ".usda", ".usdc")) else None
-        if hand_usd is None:
+        export_usd = hand_usd is None
+        if export_usd:
             hand_usd = os.path.join(parts, f"{h.name}.usda")
-            if not os.path.exists(hand_usd):
-                export_hand(h, "usd", hand_usd)
         rel = lambda p: os.path.relpath(os.path.abspath(p), led.root)  # noqa: E731
         shards = []
         for b, (o, idx) in enumerate(_batches(oi, bsize)):
@@ -737,12 +737,17 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
             recs = {str(i): rel(os.path.join(rec_dir, f"grasp_{i:05d}.npz")) for i in want}
             args = {"grasps": rel(grasps_path), "object": rel(paths[oid]), "hand_usd": rel(hand_usd), "hand": builtin,
                     "hand_file": rel(hand_file) if hand_file else None, "object_id": oid, "indices": idx.tolist(),
-                    "batch": bsize, "record": want, "recordings": recs, "output": os.path.join("shards", f"batch_{b:05d}.npz")}
+                    "batch": bsize, "record": want, "recordings": recs, "output": os.path.join("shards", f"batch_{b:05d}.npz"),
+                    "clamp": bool(clamp)}
             inputs = [args["grasps"], args["object"], args["hand_usd"]] + ([args["hand_file"]] if hand_file else [])
             shards.append(Shard(key=f"{b:05d}", args=args, inputs=tuple(dict.fromkeys(inputs)),
                                 outputs=(args["output"], *recs.values()), size=len(idx), gpu=True))
         job = verify_job(cfg, shards)
-        res = run_stage(led, job, executor, device, progress, redo_hint="rerun with --restart or pick another --out")
+        hint = "rerun with --restart or pick another --out"
+        check_settings(led, job, hint)  # before anything is written
+        if export_usd and not os.path.exists(hand_usd):
+            export_hand(h, "usd", hand_usd)
+        res = run_stage(led, job, executor, device, progress, redo_hint=hint)
         merged = VerifyResults.concat([VerifyResults.load(os.path.join(parts, s.outputs[0])) for s in shards],
                                       results_meta(cfg, h, gs, grasps_path, out, sha256_file(grasps_path),
                                                    {o["id"]: list(read_object_usd(paths[o["id"]]).designated_fingers)

@@ -456,18 +456,33 @@ def _visualizer_at(host, port):
 
 
 # ----------------------------------------------------------------------------------- loading
+def _layer_kind(path: str):
+    """(layer, cordex:kind of its default prim) read from the file's own layer, without composing
+    it (so a scene whose referenced assets are missing is named by us, not by USD's warnings)."""
+    from pxr import Sdf
+
+    try:
+        layer = Sdf.Layer.FindOrOpen(path)
+    except Exception as e:  # pxr.Tf.ErrorException
+        raise CordexError(path, f"not a readable USD file ({str(e).strip().splitlines()[-1][:200]})") from None
+    if layer is None:
+        raise CordexError(path, "not a readable USD file")
+    spec = layer.GetPrimAtPath(f"/{layer.defaultPrim}") if layer.defaultPrim else None
+    attr = spec.attributes.get("cordex:kind") if spec else None
+    return layer, (attr.default if attr is not None else None)
+
+
 def _scene_refs(path: str):
     """(object path, hand path, root pose 7, q) of a cordex grasp scene."""
-    from .scenes.usd_io import default_prim, get_attr, open_stage
-
-    stage = open_stage(path)
-    default_prim(stage, path, "grasp_scene")
+    layer, kind = _layer_kind(path)
+    if kind != "grasp_scene":
+        raise CordexError(path, f"is not a cordex grasp scene (cordex:kind = {kind!r})")
     folder = os.path.dirname(os.path.abspath(path))
     out = []
     for prim_path in ("/World/Object", "/World/Hand"):
-        prim = stage.GetPrimAtPath(prim_path)
-        refs = prim.GetMetadata("references") if prim else None
-        items = list(refs.prependedItems) + list(refs.explicitItems) if refs else []
+        spec = layer.GetPrimAtPath(prim_path)
+        refs = spec.referenceList if spec else None
+        items = (list(refs.prependedItems) + list(refs.explicitItems)) if refs else []
         if not items:
             raise CordexError(f"{path}:{prim_path}", "has no asset reference")
         asset = items[0].assetPath
@@ -475,18 +490,21 @@ def _scene_refs(path: str):
         if not os.path.isfile(full):
             raise CordexError(f"{path}:{prim_path}", f"references a missing file '{asset}'")
         out.append(full)
-    hand_prim = stage.GetPrimAtPath("/World/Hand")
-    t = hand_prim.GetAttribute("xformOp:translate").Get()
-    o = hand_prim.GetAttribute("xformOp:orient").Get()
-    q = get_attr(hand_prim, "cordex:q")
+    hand = layer.GetPrimAtPath("/World/Hand")
+
+    def value(name):
+        a = hand.attributes.get(name)
+        return a.default if a is not None else None
+
+    t, o, q = value("xformOp:translate"), value("xformOp:orient"), value("cordex:q")
     if t is None or o is None or q is None:
         raise CordexError(f"{path}:/World/Hand", "missing the grasp pose (xformOp:translate/orient, cordex:q)")
     pose = np.array([*t, o.GetReal(), *o.GetImaginary()], np.float64)
     return out[0], out[1], pose, np.asarray(q, np.float64)
 
-
 def build_view(target: str, grasps: str | None = None, contacts: str | None = None, results: str | None = None,
-               recording: str | None = None, indices=None, hand: str | None = None) -> SceneView:
+               recording: str | None = None, indices=None, hand: str | None = None, clamp: bool = False,
+               warn=None) -> SceneView:
     """A SceneView for an object USD, a grasp set (.npz), a grasp scene USD, or a recording."""
     from .hands import load_hand
     from .scenes.object_usd import read_object_usd
@@ -500,11 +518,10 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
         grasps = target if is_grasps else None
         recording = None if is_grasps else target
         target = None
+    if target is not None and ext not in (".usd", ".usda", ".usdc", ".npz"):
+        raise CordexError(target, "not something to show: give an object or scene USD, a grasp set or a recording (.npz)")
     if target is not None and ext in (".usd", ".usda", ".usdc"):
-        from .scenes.usd_io import get_attr, open_stage
-
-        stage = open_stage(target)
-        kind = get_attr(stage.GetDefaultPrim(), "cordex:kind") if stage.GetDefaultPrim() else None
+        _, kind = _layer_kind(target)
         if kind == "grasp_scene":
             obj_path, hand_path, pose, q = _scene_refs(target)
             view.add_object(read_object_usd(obj_path))
@@ -519,9 +536,19 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
         h = load_hand(hand or gs.hand)
         if h.dof != arr["q"].shape[1]:
             raise CordexError(grasps, f"grasps have {arr['q'].shape[1]} joints, hand '{h.name}' has {h.dof}")
+        gs = gs.within_limits(h, grasps, clamp, warn)
+        arr = gs.arrays
         sel = np.arange(len(gs)) if indices is None else np.asarray(indices)
         if sel.size and (sel.min() < 0 or sel.max() >= len(gs)):
             raise CordexError(f"--index {sel.tolist()}", f"out of range: the grasp set holds {len(gs)} grasps")
+        if target is not None:  # grasps shown on the object TARGET: only its own
+            name = read_object_usd(target).name
+            mine = set(gs.of_object(name).tolist()) if name in gs.object_ids else set()
+            if not mine or (indices is not None and not set(sel.tolist()) <= mine):
+                raise CordexError(grasps, f"holds no grasps of '{name}'{' among --index' if mine else ''} "
+                                          f"(its objects: {', '.join(gs.object_ids)})")
+            if indices is None:
+                sel = np.array(sorted(mine))
         ok = fail = None
         if results is not None:
             from .verify import VerifyResults
@@ -555,7 +582,10 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
         if "object" in rec:  # path relative to the recording (cordex verify --record)
             obj = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(recording)), str(rec["object"])))
             asset = read_object_usd(obj)
-        view.add_recording(h, rec, asset)
+        try:
+            view.add_recording(h, rec, asset)
+        except CordexError as e:
+            raise CordexError(recording, e.problem) from None
     if not view.commands:
         raise CordexError(str(target), "nothing to show")
     return view

@@ -124,3 +124,36 @@ def test_console_script_entry_point():
                        capture_output=True, text=True)
     assert r.returncode == 2 and "nope" in r.stderr
     np.testing.assert_equal(r.stdout, "")
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_view_ends_its_meshcat_server_on_sigterm_and_sigint(tmp_path, sig):
+    import signal
+    import time
+
+    import psutil
+
+    from cordex_warp.objects import generate_object
+    from cordex_warp.scenes.object_usd import write_object_usd
+
+    obj = str(tmp_path / "drill.usda")
+    write_object_usd(generate_object("drill", 0, 0), obj)
+    p = subprocess.Popen([sys.executable, "-m", "cordex_warp.cli", "view", obj], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    line = p.stdout.readline()  # "meshcat viewer at http://127.0.0.1:PORT/static/ (Ctrl-C to quit)"
+    assert "meshcat viewer at http://127.0.0.1:" in line, p.stderr.read()
+    servers = [c for c in psutil.Process(p.pid).children(recursive=True) if "meshcat_server" in " ".join(c.cmdline())]
+    assert servers
+    p.send_signal(getattr(signal, sig))
+    assert p.wait(timeout=30) in (0, -getattr(signal, sig))
+
+    def alive(s):
+        try:
+            return s.is_running() and s.status() != psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            return False
+
+    t0 = time.time()
+    while any(alive(s) for s in servers) and time.time() - t0 < 10:
+        time.sleep(0.1)
+    assert not any(alive(s) for s in servers)

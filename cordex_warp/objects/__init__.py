@@ -78,12 +78,12 @@ def generate_batch(category: str, count: int, seed: int, out: str, start: int = 
     objects of other seeds or counts join the same folder. Every file is written atomically.
     Returns one record per object: ``{"path", "name", "status": "written" | "kept", **summary}``.
     """
-    from ..jobs import Ledger, run_stage
+    from ..jobs import Ledger, removed_if_nothing_done, run_stage
 
     cfg = ObjectsConfig(categories=(category,), count=count, seed=seed, start=start)
     job = generate_job(cfg, lambda c: "")
     led = Ledger.read(out, "job.json", "cordex-objects-job", 1, "objects folder")
-    with led.lock():
+    with removed_if_nothing_done(led), led.lock():
         if restart:
             led.forget(job.name)
         res = run_stage(led, job, executor, progress=progress, redo_hint="rerun with --restart, or pick another --out")

@@ -86,7 +86,7 @@ def select_faces(spec: str, centroids: np.ndarray, groups: dict) -> tuple[str | 
         sel = centroids @ b[:3] > b[3]
     elif kind == "faces":
         if os.path.isfile(args):
-            idx = np.load(args) if args.endswith(".npy") else np.loadtxt(args, dtype=np.int64, ndmin=1)
+            idx = _face_file(args, spec)
         else:
             idx = []
             for tok in args.split(","):
@@ -257,7 +257,7 @@ def import_mesh(path: str, category: str, functional: list[str], avoid: list[str
     asset = ObjectAsset(
         name=name or os.path.splitext(os.path.basename(path))[0], category=category, vertices=verts, faces=faces,
         face_colors=face_colors, regions=regions, collision=pieces,
-        designated_fingers=tuple(fingers) if fingers else cat.designated_fingers,
+        designated_fingers=_fingers(fingers) if fingers else cat.designated_fingers,
         metadata={"generator": "import", "source": os.path.basename(path), "units": units, "scale": scale,
                   "origin_offset": offset.tolist(), "repairs": repairs, "collision": collision,
                   "region_specs": {"functional": list(functional), "avoid": list(avoid)},
@@ -282,3 +282,33 @@ def _choose_scale(extent: float, units: str, cat, path: str) -> float:
         more = f"; if the file is in {hint[0]}, pass --units {hint[0]}" if hint else ""
         raise CordexError(path, f"mesh is {size:g} m long, but a {cat.name} is {lo}-{hi} m{more}")
     return UNITS[units]
+
+
+def _fingers(names) -> tuple:
+    """Designated finger names, checked against the hand model's finger names."""
+    from ..hands.model import FINGERS
+
+    names = [n.strip() for n in names if n.strip()]
+    bad = [n for n in names if n not in FINGERS]
+    if bad or not names:
+        raise CordexError(f"--fingers {','.join(names)}", f"unknown finger '{bad[0] if bad else ''}' (fingers: {', '.join(FINGERS)})")
+    return tuple(dict.fromkeys(names))
+
+
+def _face_file(path: str, spec: str) -> np.ndarray:
+    """Face indices from a ``faces:FILE`` region: a ``.npy`` integer array, or whitespace-separated integers."""
+    try:
+        if path.endswith(".npy"):
+            idx = np.load(path, allow_pickle=False)
+        else:
+            with open(path) as f:
+                tokens = f.read().split()
+            idx = np.array([int(t) for t in tokens], np.int64)
+    except ValueError as e:
+        bad = str(e).split(":")[-1].strip()
+        raise CordexError(f"region '{spec}'", f"{path} must hold whitespace-separated face indices (integers), found {bad}") from None
+    except (OSError, EOFError) as e:
+        raise CordexError(f"region '{spec}'", f"cannot read {path} ({e})") from None
+    if not np.issubdtype(np.asarray(idx).dtype, np.integer):
+        raise CordexError(f"region '{spec}'", f"{path} must hold integer face indices, not {np.asarray(idx).dtype}")
+    return np.asarray(idx, np.int64).reshape(-1)
