@@ -79,6 +79,8 @@ class AdaptConfig:
                             help="energy term weights: prior, stab, aux, joint, pen, spen")
     alpha: float = setting(DEFAULT_ALPHA, min=0, cli=False, help="m^2: weight of the normal mismatch in the contact prior")
     objects_per_shard: int = setting(16, min=1, cli=False, help="objects adapted together in one launch (one shard of the job)")
+    allow_missing: bool = setting(False, help="go on when a contacts file marks a designated finger as missing (the "
+                                  "transfer found no correspondence for it): it gets no target")
 
     def __post_init__(self):
         validate(self)
@@ -512,6 +514,16 @@ def _frame_with_y(u):
 
 
 # ----------------------------------------------------------------------------------- the stage
+def check_missing(cs, where: str, cfg: AdaptConfig, asset):
+    """Refuse a contact set whose transfer left a designated finger of the object without candidates,
+    unless ``allow_missing``. Other fingers without candidates just get no target (as contacts from
+    the labelled regions give none)."""
+    missing = [f for f in (cs.meta or {}).get("missing") or [] if f in asset.designated_fingers]
+    if missing and not cfg.allow_missing:
+        raise CordexError(where, f"the transfer found no contact for the designated finger(s) {', '.join(missing)} on this "
+                                 f"object; --allow-missing goes on without {'it' if len(missing) == 1 else 'them'}")
+
+
 def _worst_finger(x: np.ndarray) -> np.ndarray:
     """(N,) the largest entry per row of (N, F), ignoring NaN (NaN where a row is all NaN)."""
     out = np.where(np.isnan(x), -np.inf, x).max(axis=1) if x.size else np.full(len(x), np.nan)
@@ -567,6 +579,7 @@ def adapt_shard(ctx, shard, settings) -> dict:
         cs.validate(cp, asset)
         if cs.object_name and cs.object_name != asset.name:
             raise CordexError(cp, f"contacts are for object '{cs.object_name}', not '{asset.name}'")
+        check_missing(cs, cp, cfg, asset)
         sets.append(cs)
     t0 = time.perf_counter()
     ad = Adapter(hand, assets, sets, device, cfg)
@@ -660,6 +673,7 @@ def adapt_files(hand_name: str, object_paths: list[str], contact_paths: list[str
         bad = [f for f in cs.fingers if f not in hand.fingers]
         if bad:
             raise CordexError(cp, f"finger '{bad[0]}' is not a finger of hand '{hand.name}' ({', '.join(hand.fingers)})")
+        check_missing(cs, cp, cfg, a)
     parts = out + ".parts"
     led = Ledger.read(parts, "job.json", "cordex-adapt-job", 1, "adaptation job")
     t0 = time.time()

@@ -120,7 +120,9 @@ def main():
     Stages so far:
       objects   generate the nine categories, import your own meshes (USD assets)
       hands     built-in Shadow / Inspire hands, any MJCF/URDF hand, export
-      contacts  candidate contacts per fingertip (from labelled regions, for now)
+      demo      built-in demonstrations, ingest of a recorded one (scale, fingertip contacts)
+      transfer  a demo's contacts carried to new objects (2D matching, 3D clustering)
+      contacts  candidate contacts from labelled regions (the oracle)
       adapt     batched grasp optimisation in Warp kernels
       verify    batched Newton verification under six pushes
       render    RGB-D datasets by Warp ray casting
@@ -149,14 +151,15 @@ def _run_options(fn):
 @main.command("run")
 @click.option("--out", default="cordex_out", show_default=True, help="The run directory (created, or resumed).")
 @_run_options
-@click.option("--seed", type=int, default=None, help="Seed of every stage (objects, split, contacts, adapt, verify, render). [default: 0]")
+@click.option("--seed", type=int, default=None,
+              help="Seed of every stage (objects, split, demo, contacts, transfer, adapt, verify, render). [default: 0]")
 @click.option("--category", "categories", multiple=True, help="Restrict to these categories (repeatable).")
 @click.option("--hand", "hands", multiple=True, help="Hands (repeatable; default: every built-in hand).")
 @set_option
 @restart_option
 @click.option("--from", "from_stage", default=None, metavar="STAGE",
-              help="Redo this stage and every stage that depends on it (hands, objects, check, split, contacts, adapt, "
-                   "verify, scenes, render).")
+              help="Redo this stage and every stage that depends on it (hands, objects, check, split, demos, contacts, "
+                   "adapt, verify, scenes, render).")
 @device_option
 @executor_options
 @json_option
@@ -178,7 +181,7 @@ def run_cmd(out, seed, categories, hands, sets, restart, from_stage, device, exe
         v, lab = values_of(opts, cls, {"num": "--grasps"} if name == "adapt" else None)
         values[name], labels[name] = v, lab
     if seed is not None:
-        for name in ("objects", "split", "contacts", "adapt", "verify", "render"):
+        for name in ("objects", "split", "demo", "contacts", "transfer", "adapt", "verify", "render"):
             values[name]["seed"], labels[name]["seed"] = seed, "--seed"
     if categories:
         values["objects"]["categories"], labels["objects"]["categories"] = tuple(categories), "--category"
@@ -461,6 +464,115 @@ def contacts_from_regions(object_usd, out, sets, as_json, **opts):
     _emit(as_json, s, f"wrote {out}: " + ", ".join(f"{f} ({n} candidates)" for f, n in s["fingers"].items()))
 
 
+# ----------------------------------------------------------------------------------- demo, transfer
+@main.group("demo")
+def demo_grp():
+    """Demonstrations: the built-in ones, and ingest (scale and fingertip contacts) of any demo folder."""
+
+
+def _demo_options(only=None, exclude=()):
+    def deco(fn):
+        from .config import click_options
+        from .demo import DemoConfig
+
+        return click_options(DemoConfig, only=only, exclude=exclude)(fn)
+
+    return deco
+
+
+@demo_grp.command("make")
+@click.option("--category", required=True, help="One of the nine categories.")
+@click.option("--out", required=True, help="Demo folder to write.")
+@_demo_options(exclude=("contact_distance",))
+@device_option
+@json_option
+def demo_make(category, out, device, as_json, **opts):
+    """Write the built-in demonstration of a category: frames, masks, a point cloud at a wrong
+    scale, noisy fingertip keypoints, and (for scoring only) the authored truth."""
+    from .demo import DemoConfig, make_demo
+    from .objects import resolve_category
+
+    cfg = _config(DemoConfig, opts, ())
+    resolve_category(category)
+    check_output(out, "folder")
+    if os.path.isdir(out) and os.listdir(out):
+        raise CordexError(out, "exists and is not empty; pick a new folder")
+    s = make_demo(category, out, frames=cfg.frames, width=cfg.size, height=cfg.size, seed=cfg.seed, tip_noise=cfg.tip_noise,
+                  device=device)
+    _emit(as_json, s, f"wrote the {s['category']} demo to {out}: {s['frames']} frames of {s['object']}, "
+                      f"contacts of {', '.join(s['fingers'])}")
+
+
+@demo_grp.command("ingest")
+@click.argument("demo")
+@_demo_options(only=("contact_distance",))
+@json_option
+def demo_ingest(demo, as_json, **opts):
+    """Recover a demo's scale and its fingertip contacts (writes DEMO/ingested.json)."""
+    from .demo import DemoConfig, ingest
+
+    cfg = _config(DemoConfig, opts, ())
+    d = ingest(demo, cfg.contact_distance)
+    s = d.to_json()
+    s.pop("cam_pose")
+    s["out"] = os.path.join(demo, "ingested.json")
+    lines = [f"{demo}: scale {d.scale:.5g} m per unit (fingertips a median {1000 * d.residual:.1f} mm from the object) -> {s['out']}"]
+    lines += [f"  {f:7s} contact at {np.round(c['position'], 4).tolist()}, fingertip {1000 * c['tip_distance']:.1f} mm off, "
+              f"visible in {len(c['frames'])} frames" for f, c in d.contacts.items()]
+    _emit(as_json, s, "\n".join(lines))
+
+
+def _transfer_options(fn):
+    from .config import click_options
+    from .transfer import TransferConfig
+
+    return click_options(TransferConfig)(fn)
+
+
+@main.command("transfer")
+@click.option("--demo", "demo", required=True, help="Demo folder (ingested first if needed).")
+@click.option("--object", "objects", multiple=True, required=True, help="Object USD file or a folder of them (repeatable).")
+@click.option("--out", required=True, help="Folder of contacts files (<object id>.json), resumable.")
+@_transfer_options
+@set_option
+@device_option
+@restart_option
+@executor_options
+@json_option
+def transfer_cmd(demo, objects, out, sets, device, restart, executor, address, as_json, **opts):
+    """Carry the demo's fingertip contacts to new objects (2D matching against renders, back-projection,
+    3D clustering): K candidates per fingertip with confidences, a contacts file per object."""
+    from .jobs import make_executor
+    from .transfer import TransferConfig, transfer_files
+
+    cfg = _config(TransferConfig, opts, sets)
+    paths = _usd_files(objects)
+    check_output(out, "folder", inputs=(demo, *paths))
+    with _quiet_stdout():
+        s = transfer_files(demo, paths, out, cfg, device=device, executor=make_executor(executor, address),
+                           progress=_progress(as_json), restart=restart)
+    lines = [f"transferred {demo} to {len(s['objects'])} objects in {out} ({s['transferred']} new, {s['kept']} kept; "
+             f"{s['objects_per_s']} objects/s, matcher {s['matcher']})"]
+    for o in s["objects"]:
+        miss = f"; missing {', '.join(o['missing'])}" if o.get("missing") else ""
+        lines.append(f"  {o['id']}: " + ", ".join(f"{f} {n}" for f, n in o["fingers"].items()) + miss)
+    _emit(as_json, s, "\n".join(lines))
+
+
+def _usd_files(objects) -> list[str]:
+    """Object paths, folders expanded to the USD files in them."""
+    paths = []
+    for o in objects:
+        if os.path.isdir(o):
+            found = sorted(os.path.join(o, f) for f in os.listdir(o) if f.endswith((".usd", ".usda", ".usdc")))
+            if not found:
+                raise CordexError(o, "folder holds no USD files")
+            paths += found
+        else:
+            paths.append(o)
+    return paths
+
+
 # ----------------------------------------------------------------------------------- adapt
 def _adapt_options(fn):
     from .adapt import AdaptConfig
@@ -569,16 +681,8 @@ def render_cmd(objects, sets, device, out, restart, executor, address, as_json, 
     from .render import RenderConfig, render_dataset
 
     cfg = _config(RenderConfig, opts, sets)
-    paths = []
-    for o in objects:
-        if os.path.isdir(o):
-            found = sorted(os.path.join(o, f) for f in os.listdir(o) if f.endswith((".usd", ".usda", ".usdc")))
-            if not found:
-                raise CordexError(o, "folder holds no USD files")
-            paths += found
-        else:
-            paths.append(o)
-    check_output(out, "folder")
+    paths = _usd_files(objects)
+    check_output(out, "folder", inputs=paths)
     with _quiet_stdout():
         s = render_dataset(paths, out, cfg, device=device, progress=_progress(as_json), executor=make_executor(executor, address),
                            restart=restart)

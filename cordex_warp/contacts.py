@@ -36,6 +36,7 @@ FINGER_SPACING = 0.022  # metres: adjacent fingertips of a human-sized hand (Sha
 
 
 class ContactSource(Choice):
+    DEMO = "demo"  # transferred from the category's demonstration (cordex_warp.transfer)
     REGIONS = "regions"  # from the object's labelled functional regions (an oracle)
 
 
@@ -44,8 +45,9 @@ class ContactsConfig:
     """Settings of the contacts stage (``--set contacts.KEY=VALUE``)."""
 
     SECTION: ClassVar[str] = "contacts"
-    source: ContactSource = setting(ContactSource.REGIONS, choices=ContactSource, cli=False,
-                                    help="where candidates come from: regions (labelled functional regions)")
+    source: ContactSource = setting(ContactSource.DEMO, choices=ContactSource, cli=False,
+                                    help="where a run's candidates come from: demo (transferred from the category's "
+                                         "demonstration, all five fingers) or regions (the labelled functional regions, an oracle)")
     k: int = setting(3, min=1, max=32, help="candidates per finger")
     samples: int = setting(600, min=8, max=100000, cli=False, help="surface samples of the region that are clustered")
     spacing: float = setting(FINGER_SPACING, min=0, min_exclusive=True, cli=False,

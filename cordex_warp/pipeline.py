@@ -7,13 +7,15 @@ run's manifest, so a re-run resumes every stage where it stopped):
 ``objects``   objects of every category (USD), registered by id with their hashes
 ``check``     every hand and object file loaded back in Newton
 ``split``     the deterministic train / val / test split per category
-``contacts``  contact candidates per object (from its labelled regions, for now)
+``demos``     each category's built-in demonstration, ingested (scale, fingertip contacts)
+``contacts``  contact candidates per object: the demo's contacts transferred to it (or, with
+              ``contacts.source=regions``, from its labelled regions: an oracle)
 ``adapt``     grasps per object and hand, optimised in Warp kernels
 ``verify``    every grasp checked in a batched Newton simulation
 ``scenes``    per object its best verified grasp as a USD scene; a viewer page per hand
 ``render``    RGB-D views of every object
 
-Transfer and training will join them. Settings are the stage configs of
+Training will join them. Settings are the stage configs of
 :class:`RunSettings`; a stage run with other settings is refused unless it is redone
 (``restart``, or ``from_stage``: that stage and the stages after it that depend on it).
 """
@@ -28,16 +30,19 @@ import numpy as np
 
 from .adapt import AdaptConfig
 from .config import build, setting, to_dict, validate
-from .contacts import ContactsConfig
+from .contacts import ContactsConfig, ContactSource
+from .demo import DemoConfig
 from .errors import CordexError
 from .objects import ObjectsConfig
 from .render import RenderConfig
 from .rundir import RunDir, SplitConfig, assign_split
+from .transfer import TransferConfig
 from .verify import VerifyConfig
 
-STAGES = ("hands", "objects", "check", "split", "contacts", "adapt", "verify", "scenes", "render")
-DEPENDS = {"hands": (), "objects": (), "check": ("hands", "objects"), "split": ("objects",), "contacts": ("objects",),
-           "adapt": ("hands", "contacts"), "verify": ("adapt",), "scenes": ("verify",), "render": ("objects",)}
+STAGES = ("hands", "objects", "check", "split", "demos", "contacts", "adapt", "verify", "scenes", "render")
+DEPENDS = {"hands": (), "objects": (), "check": ("hands", "objects"), "split": ("objects",), "demos": (),
+           "contacts": ("objects", "demos"), "adapt": ("hands", "contacts"), "verify": ("adapt",), "scenes": ("verify",),
+           "render": ("objects",)}
 
 
 @dataclass(kw_only=True)
@@ -60,8 +65,8 @@ class RunConfig:
             raise CordexError(f"hand '{bad[0] if bad else ''}'", f"choose among the built-in hands ({', '.join(list_hands())})")
 
 
-SECTIONS = {"run": RunConfig, "objects": ObjectsConfig, "split": SplitConfig, "contacts": ContactsConfig,
-            "adapt": AdaptConfig, "verify": VerifyConfig, "render": RenderConfig}
+SECTIONS = {"run": RunConfig, "objects": ObjectsConfig, "split": SplitConfig, "demo": DemoConfig, "contacts": ContactsConfig,
+            "transfer": TransferConfig, "adapt": AdaptConfig, "verify": VerifyConfig, "render": RenderConfig}
 
 
 @dataclass(kw_only=True)
@@ -71,7 +76,9 @@ class RunSettings:
     run: RunConfig = field(default_factory=RunConfig)
     objects: ObjectsConfig = field(default_factory=ObjectsConfig)
     split: SplitConfig = field(default_factory=SplitConfig)
+    demo: DemoConfig = field(default_factory=DemoConfig)
     contacts: ContactsConfig = field(default_factory=ContactsConfig)
+    transfer: TransferConfig = field(default_factory=TransferConfig)
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
@@ -189,9 +196,13 @@ def _hands_job(s: RunSettings):
 
 def _object_jobs(run: RunDir, s: RunSettings) -> dict:
     """The StageJobs after ``objects``, over the registered objects (in id order)."""
+    import dataclasses
+
     from .adapt import adapt_job
+    from .demo import demos_job
     from .jobs import Shard, StageJob
     from .render import render_job
+    from .transfer import transfer_job
     from .verify import verify_job
 
     reg = run.objects
@@ -204,9 +215,16 @@ def _object_jobs(run: RunDir, s: RunSettings) -> dict:
     jobs["split"] = StageJob(name="split", settings={"split": to_dict(s.split)}, unit="objects", fn=_split_shard, shards=(
         Shard(key="split", args={"objects": [[i, reg[i]["category"]] for i in ids], "output": "split.json"},
               outputs=("split.json",), size=len(ids)),))
-    jobs["contacts"] = StageJob(name="contacts", settings={"contacts": to_dict(s.contacts)}, unit="objects", fn=_contacts_shard,
-                                shards=tuple(Shard(key=i, args={"object": reg[i]["path"], "output": f"contacts/{i}.json"},
-                                                   inputs=(reg[i]["path"],), outputs=(f"contacts/{i}.json",)) for i in ids))
+    cats = sorted({reg[i]["category"] for i in ids})
+    jobs["demos"] = demos_job(s.demo, cats, lambda c: f"demos/{c}")
+    if s.contacts.source == ContactSource.DEMO:
+        tj = transfer_job(s.transfer, lambda c: f"demos/{c}", [{"id": i, "object": reg[i]["path"], "category": reg[i]["category"]}
+                                                               for i in ids], lambda i: f"contacts/{i}.json")
+        jobs["contacts"] = dataclasses.replace(tj, name="contacts", settings={"contacts": to_dict(s.contacts), **tj.settings})
+    else:
+        jobs["contacts"] = StageJob(name="contacts", settings={"contacts": to_dict(s.contacts)}, unit="objects", fn=_contacts_shard,
+                                    shards=tuple(Shard(key=i, args={"object": reg[i]["path"], "output": f"contacts/{i}.json"},
+                                                       inputs=(reg[i]["path"],), outputs=(f"contacts/{i}.json",)) for i in ids))
     objs = [{"id": i, "object": reg[i]["path"], "contacts": f"contacts/{i}.json"} for i in ids]
     adapt = [adapt_job(s.adapt, h, None, objs, out_of=lambda i, h=h: f"grasps/{h}/{i}.npz") for h in hands]
     jobs["adapt"] = StageJob(name="adapt", settings=adapt[0].settings, unit="grasps", fn=adapt[0].fn,
@@ -240,7 +258,7 @@ def _enabled(s: RunSettings) -> list[str]:
     on = ["hands", "objects"]
     if s.run.check_newton:
         on.append("check")
-    on += ["split", "contacts"]
+    on += ["split"] + (["demos"] if s.contacts.source == ContactSource.DEMO else []) + ["contacts"]
     if s.run.adapt:
         on.append("adapt")
         if s.run.verify:
@@ -315,7 +333,7 @@ def run_pipeline(out: str, settings: RunSettings | None = None, device=None, exe
         run.save()
         jobs = _object_jobs(run, s)
         results = {"hands": hands, "objects": objects}
-        for name in ("check", "split", "contacts", "adapt", "verify", "scenes", "render"):
+        for name in ("check", "split", "demos", "contacts", "adapt", "verify", "scenes", "render"):
             if name not in enabled:
                 continue
             results[name] = stage(jobs[name])

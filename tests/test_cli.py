@@ -106,8 +106,8 @@ def test_main_job_on_builtin_default(tmp_path):
     assert again["objects"]["kept"] == 2 and all(st["ran"] == 0 for st in again["stages"].values())
     assert again["adapt"] == s["adapt"]
     st = run_json("status", tmp_path / "out")
-    assert [x["stage"] for x in st["stages"]] == ["hands", "objects", "check", "split", "contacts", "adapt", "verify", "scenes",
-                                                   "render"]
+    assert [x["stage"] for x in st["stages"]] == ["hands", "objects", "check", "split", "demos", "contacts", "adapt", "verify",
+                                                   "scenes", "render"]
     assert all(x["status"] == "done" and x["shards_done"] == x["shards_total"] for x in st["stages"])
     # other settings are refused, --from redoes a stage and what depends on it
     r = run("run", "--out", tmp_path / "out", *args, "--iterations", 6, ok=False)
