@@ -59,7 +59,11 @@ class TransferConfig:
     weights: str | None = setting(None, cli=False, help="local weights file of a learned matcher (never downloaded)")
     views: int = setting(64, min=4, max=1024, help="viewpoints on a sphere the new object is rendered from")
     size: int = setting(192, min=32, max=1024, help="render width and height, pixels")
-    top_views: int = setting(3, min=1, max=64, help="renders matched per demo frame (best silhouette agreement first)")
+    pool_views: int = setting(12, min=1, max=256, cli=False, help="renders per demo frame whose silhouettes agree best with "
+                              "its object mask: each implies a rotation of the demo object onto the new one")
+    consensus_deg: float = setting(35.0, min=1.0, max=180.0, cli=False,
+                                   help="degrees: renders whose implied rotation is this close to the one most frames agree on are matched")
+    top_views: int = setting(3, min=1, max=64, help="renders matched per demo frame (consistent with that rotation, best silhouette first)")
     radius_px: float = setting(8.0, min=1.0, max=200.0, cli=False, help="matches within this many pixels of a contact carry it")
     min_matches: int = setting(3, min=3, max=1000, cli=False, help="matches needed around a contact to carry it")
     eps: float = setting(0.008, min=0, min_exclusive=True, help="m: DBSCAN neighbourhood of the back-projected points")
@@ -280,6 +284,57 @@ def carry(u: np.ndarray, m: Matches, radius: float, min_matches: int):
     return sol[2], float(m.confidence[near].mean())
 
 
+def _rz(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _angle(Ra, Rb) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1.0, 1.0))))
+
+
+def select_views(demo, ingested, frames, vb, masks1, cfg: TransferConfig) -> dict:
+    """{frame: [render views]}: per demo frame, the renders to match. Each frame's ``pool_views``
+    renders of best silhouette agreement (and both in-plane turns of each) imply a rotation of
+    the demo object onto the new one (target camera, the in-plane turn, demo camera); the rotation
+    most frames agree on (within ``consensus_deg``) picks, per frame, the renders consistent with
+    it, best silhouette first. Silhouettes alone confuse a view with its mirror image across the
+    object (the same outline seen from behind); the demo's known cameras tie the frames together."""
+    from .transforms import quat_to_mat
+
+    hyps = []  # (frame, view, iou, R)
+    for t in frames:
+        m0 = demo.mask[t] > 0
+        if m0.sum() < 10:
+            continue
+        Rd = quat_to_mat(ingested.cam_pose[t, 3:] / np.linalg.norm(ingested.cam_pose[t, 3:]))
+        cands = []
+        for v in range(len(vb)):
+            for iou, A in silhouette_alignments(m0, masks1[v]):
+                cands.append((iou, v, A))
+        cands.sort(key=lambda x: -x[0])
+        for iou, v, A in cands[:2 * cfg.pool_views]:
+            theta = float(np.arctan2(A[1, 0], A[0, 0]))
+            Rt = quat_to_mat(vb.cam_pose[v, 3:])
+            hyps.append((t, v, iou, Rt @ _rz(theta) @ Rd.T))
+    if not hyps:
+        return {}
+    best, best_score = None, -1.0
+    for _, _, _, Rh in hyps:
+        per_frame: dict = {}
+        for t, _, iou, R in hyps:
+            if _angle(R, Rh) < cfg.consensus_deg:
+                per_frame[t] = max(per_frame.get(t, 0.0), iou)
+        score = sum(per_frame.values())
+        if score > best_score:
+            best, best_score = Rh, score
+    out: dict = {}
+    for t, v, iou, R in sorted(hyps, key=lambda h: -h[2]):
+        if _angle(R, best) < cfg.consensus_deg and v not in out.setdefault(t, []) and len(out[t]) < cfg.top_views:
+            out[t].append(v)
+    return {t: vs for t, vs in out.items() if vs}
+
+
 @dataclass
 class TransferResult:
     contacts: object  # ContactSet
@@ -352,19 +407,12 @@ def transfer_to_object(demo, ingested, asset, cfg: TransferConfig | None = None,
     pts = {f: [] for f in ingested.contacts}
     conf = {f: [] for f in ingested.contacts}
     t1 = time.perf_counter()
+    chosen = select_views(demo, ingested, frames, vb, masks1, cfg)
     for t in frames:
         m0 = demo.mask[t] > 0
-        if m0.sum() < 10:
-            continue
-        scores = []
-        for v in range(len(vb)):
-            al = silhouette_alignments(m0, masks1[v])
-            if al:
-                scores.append((al[0][0], v))
-        scores.sort(key=lambda x: -x[0])
         here = {f: _project(c["position"], demo.intrinsics[t], ingested.cam_pose[t]) for f, c in ingested.contacts.items()
                 if t in c["frames"]}
-        for _, v in scores[:cfg.top_views]:
+        for v in chosen.get(t, []):
             m = matcher.match(demo.rgb[t], m0, rgb1[v], masks1[v])
             for f, u in here.items():
                 c = carry(u, m, cfg.radius_px, cfg.min_matches)
@@ -380,12 +428,15 @@ def transfer_to_object(demo, ingested, asset, cfg: TransferConfig | None = None,
     for f in ingested.contacts:
         P = np.array(pts[f]).reshape(-1, 3)
         C = np.array(conf[f])
-        if len(P) < cfg.min_samples:
+        if len(P) == 0:
             missing.append(f)
             continue
-        labels = DBSCAN(eps=cfg.eps, min_samples=cfg.min_samples).fit(P).labels_
-        ids, counts = np.unique(labels[labels >= 0], return_counts=True)
-        if len(ids) == 0:
+        for eps in (cfg.eps, 2 * cfg.eps):  # a contact seen in few frames has few points: a wider neighbourhood next
+            labels = DBSCAN(eps=eps, min_samples=min(cfg.min_samples, len(P))).fit(P).labels_
+            ids, counts = np.unique(labels[labels >= 0], return_counts=True)
+            if len(ids):
+                break
+        if len(ids) == 0:  # every point is noise: none agrees with another
             missing.append(f)
             continue
         order = ids[np.lexsort((ids, -counts))][:cfg.clusters]
