@@ -30,9 +30,28 @@ def _oversample(args) -> dict:
     return {} if args.oversample is None else {"oversample": args.oversample}
 
 
+def contacts_for(a, args, folder: str):
+    """The object's contacts: from its labelled regions, or transferred from the category's built-in
+    demo with K candidates per finger (``transfer``: the transfer's K, ``transfer1``: K = 1)."""
+    from cordex_warp.contacts import from_regions
+
+    if args.contacts == "regions":
+        return from_regions(a)
+    from cordex_warp.demo import Demo, ingest, make_demo
+    from cordex_warp.transfer import TransferConfig, transfer_to_object
+
+    demo = os.path.join(folder, f"demo_{a.category}")
+    if not os.path.exists(os.path.join(demo, "ingested.json")):
+        make_demo(a.category, demo, device=args.device)
+        ingest(demo)
+    from cordex_warp.demo import IngestedDemo
+
+    cfg = TransferConfig(clusters=1) if args.contacts == "transfer1" else TransferConfig()
+    return transfer_to_object(Demo.load(demo), IngestedDemo.load(demo), a, cfg, args.device).contacts
+
+
 def evaluate(hand_name: str, category: str, args, folder: str) -> dict:
     from cordex_warp.adapt import AdaptConfig, Adapter, grasp_checks
-    from cordex_warp.contacts import from_regions
     from cordex_warp.hands import export_hand, load_hand
     from cordex_warp.objects import generate_object
     from cordex_warp.scenes.object_usd import write_object_usd
@@ -48,8 +67,8 @@ def evaluate(hand_name: str, category: str, args, folder: str) -> dict:
     if not os.path.exists(obj_usd):
         write_object_usd(a, obj_usd)
     n = args.grasps
-    r = Adapter(h, [a], [from_regions(a)], args.device, AdaptConfig(iterations=args.iterations, seed=args.seed,
-                                                                     **_oversample(args))).run(n)
+    r = Adapter(h, [a], [contacts_for(a, args, folder)], args.device,
+                AdaptConfig(iterations=args.iterations, seed=args.seed, allow_missing=True, **_oversample(args))).run(n)
     cd = np.nanmax(r["contact_distance"], axis=1)
     ok = grasp_checks(r)  # every designated finger within 2 mm, < 1 mm interpenetration, joints in limits
     v = Verifier(h, hand_usd, obj_usd, a, 3 * n, VerifyConfig(**({"substeps": args.substeps} if args.substeps else {})), args.device)
@@ -96,6 +115,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--substeps", type=int, default=0, help="substeps of the batched verification (0: the protocol's 2)")
     ap.add_argument("--reference-substeps", type=int, default=0, help="also run MuJoCo C with this many substeps (0: off)")
+    ap.add_argument("--contacts", choices=["regions", "transfer", "transfer1"], default="regions",
+                    help="contacts from the labelled regions, or transferred from the built-in demo (K=3, or K=1)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -108,7 +129,8 @@ def main():
                 print(json.dumps(rows[-1]), flush=True)
     cols = ["ok", "stable", "success", "opened_success", "away_success", "success_pen2", "opened_success_pen2"]
     cols += ["reference_stable", "both_stable", "agree"] if args.reference_substeps else []
-    print(f"\ncommit {git_commit()}, {args.grasps} grasps per category, {args.iterations} iterations, oversample {args.oversample or 'default'}")
+    print(f"\ncommit {git_commit()}, {args.grasps} grasps per category, {args.iterations} iterations, "
+          f"oversample {args.oversample or 'default'}, contacts {args.contacts}")
     print(f"{'hand':8s} {'category':13s} " + " ".join(f"{c:>14s}" for c in cols))
     for r in rows:
         print(f"{r['hand']:8s} {r['category']:13s} " + " ".join(f"{r[c]:14.2f}" if isinstance(r[c], float) else f"{r[c]:14d}" for c in cols))

@@ -153,6 +153,13 @@ def inputs(tmp_path_factory) -> dict:
     _cli(["run", "--out", "myrun", "--count", 1, "--category", "drill", "--hand", "inspire", "--no-adapt", "--no-render",
           "--no-newton", "--no-verify"], d)
     p["run"] = str(d / "myrun")
+    p["demo"] = str(d / "myrun" / "demos" / "drill")  # a built-in demo, ingested by the run
+    shutil.copytree(p["demo"], d / "demo_trunc")
+    with open(d / "demo_trunc" / "frames.npz", "r+b") as fh:
+        fh.truncate(1000)
+    p["demo_trunc"] = str(d / "demo_trunc")
+    os.makedirs(d / "demo_empty")
+    p["demo_empty"] = str(d / "demo_empty")
 
     # a mesh to import (metres), the generated drill's surface
     import trimesh
@@ -390,7 +397,37 @@ IMPORT = ["objects", "import", "{drill_stl}", "--category", "drill", "--collisio
 FUNC = "--functional"
 GOOD_REGION = "trigger=plane:0,0,1,0"
 
+DEMO_MAKE = ["demo", "make", "--category", "drill", "--frames", "2", "--size", "32", "--device", "cpu"]
+TRANSFER = ["transfer", "--demo", "{demo}", "--object", "{obj}", "--device", "cpu", "--views", "8", "--size", "32"]
+
 CASES = [
+    # --- demo make / ingest, transfer --------------------------------------------------------------------
+    case("demo-make-category-unknown", ["demo", "make", "--category", "toaster", "--out", "d"], "toaster"),
+    case("demo-make-frames-one", [*DEMO_MAKE, "--frames", "1", "--out", "d"], "--frames"),
+    case("demo-make-frames-huge", [*DEMO_MAKE, "--frames", "100000", "--out", "d"], "--frames"),
+    case("demo-make-size-tiny", [*DEMO_MAKE, "--size", "4", "--out", "d"], "--size"),
+    case("demo-make-noise-negative", [*DEMO_MAKE, "--noise", "-1", "--out", "d"], "--noise"),
+    case("demo-make-seed-negative", [*DEMO_MAKE, "--seed", "-1", "--out", "d"], "--seed"),
+    case("demo-make-out-is-file", [*DEMO_MAKE, "--out", "{c}"], "{c}"),
+    case("demo-make-out-not-empty", [*DEMO_MAKE, "--out", "{objs}"], "{objs}"),
+    case("demo-ingest-missing", ["demo", "ingest", "nothing"], "nothing"),
+    case("demo-ingest-not-a-demo", ["demo", "ingest", "{demo_empty}"], "demo.json"),
+    case("demo-ingest-truncated-frames", ["demo", "ingest", "{demo_trunc}"], "frames.npz"),
+    case("demo-ingest-contact-distance-zero", ["demo", "ingest", "{demo}", "--contact-distance", "0"], "--contact-distance"),
+    case("transfer-demo-missing", ["transfer", "--demo", "nothing", "--object", "{obj}", "--out", "t"], "nothing"),
+    case("transfer-demo-truncated", ["transfer", "--demo", "{demo_trunc}", "--object", "{obj}", "--out", "t"], "frames.npz"),
+    case("transfer-object-missing", ["transfer", "--demo", "{demo}", "--object", "missing.usda", "--out", "t"], "missing.usda"),
+    case("transfer-object-truncated", [*TRANSFER, "--object", "{trunc_usda}", "--out", "t"], "{trunc_usda}"),
+    case("transfer-views-tiny", [*TRANSFER, "--views", "2", "--out", "t"], "--views"),
+    case("transfer-k-zero", [*TRANSFER, "--k", "0", "--out", "t"], "--k"),
+    case("transfer-eps-zero", [*TRANSFER, "--eps", "0", "--out", "t"], "--eps"),
+    case("transfer-matcher-unknown", [*TRANSFER, "--matcher", "magic", "--out", "t"], "--matcher"),
+    case("transfer-loftr-without-weights", [*TRANSFER, "--matcher", "loftr", "--out", "t"], "transfer.weights"),
+    case("transfer-loftr-weights-missing", [*TRANSFER, "--matcher", "loftr", "--set", "transfer.weights=none.pt", "--out", "t"],
+         "none.pt"),
+    case("transfer-set-other-section", [*TRANSFER, "--set", "adapt.num=2", "--out", "t"], "adapt"),
+    case("transfer-out-is-file", [*TRANSFER, "--out", "{c}"], "{c}"),
+    case("transfer-address-without-ray", [*TRANSFER, "--address", "127.0.0.1:6379", "--out", "t"], "--address"),
     # --- click usage errors: one error: line like ours -------------------------------------------------
     case("usage-unknown-command", ["frobnicate"], "frobnicate"),
     case("usage-unknown-subcommand", ["hands", "frobnicate"], "frobnicate"),
