@@ -97,7 +97,7 @@ class Matcher(Protocol):
 
 def structure_image(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """uint8 structure of an object image: the mask's normalised distance transform (the outline)
-    plus the gradient magnitude of the grey image inside the mask (the parts' boundaries)."""
+    plus the largest gradient magnitude of the colour channels inside the mask (the parts' boundaries)."""
     import cv2
 
     m = mask.astype(np.uint8)
@@ -105,9 +105,9 @@ def structure_image(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
         return np.zeros(mask.shape, np.uint8)
     dt = cv2.distanceTransform(m, cv2.DIST_L2, 5)
     dt = dt / max(float(dt.max()), 1e-6)
-    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
-    gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
-    grad = np.sqrt(gx * gx + gy * gy)
+    img = image.astype(np.float32) / 255.0
+    gx, gy = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+    grad = np.sqrt(gx * gx + gy * gy).max(axis=2)  # colour edges too: parts of another hue, not only another brightness
     grad = grad / max(float(np.percentile(grad[m > 0], 99)) if (m > 0).any() else 1.0, 1e-6)
     out = np.where(m > 0, 0.6 * dt + 0.4 * np.clip(grad, 0, 1), 0.0)
     return (np.clip(out, 0, 1) * 255).astype(np.uint8)
@@ -293,25 +293,44 @@ def _angle(Ra, Rb) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1.0, 1.0))))
 
 
-def select_views(demo, ingested, frames, vb, masks1, cfg: TransferConfig) -> dict:
+def _ncc(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> float:
+    if m.sum() < 10:
+        return 0.0
+    x, y = a[m].astype(np.float64), b[m].astype(np.float64)
+    x, y = x - x.mean(), y - y.mean()
+    return float((x * y).sum() / max(np.sqrt((x * x).sum() * (y * y).sum()), 1e-9))
+
+
+def select_views(demo, ingested, frames, vb, masks1, cfg: TransferConfig, rgb1=None) -> dict:
     """{frame: [render views]}: per demo frame, the renders to match. Each frame's ``pool_views``
-    renders of best silhouette agreement (and both in-plane turns of each) imply a rotation of
-    the demo object onto the new one (target camera, the in-plane turn, demo camera); the rotation
-    most frames agree on (within ``consensus_deg``) picks, per frame, the renders consistent with
-    it, best silhouette first. Silhouettes alone confuse a view with its mirror image across the
-    object (the same outline seen from behind); the demo's known cameras tie the frames together."""
+    renders of best agreement (silhouette IoU after the moment alignment, times how well the
+    aligned structure images correlate), both in-plane turns of each, imply a rotation of the demo
+    object onto the new one (target camera, the in-plane turn, demo camera); the rotation most
+    frames agree on (within ``consensus_deg``) picks, per frame, the renders consistent with it,
+    best first. Silhouettes alone confuse a view with its mirror image across the object (the same
+    outline seen from behind); the inner structure and the demo's known cameras, tying the frames
+    together, tell them apart."""
+    import cv2
+
     from .transforms import quat_to_mat
 
-    hyps = []  # (frame, view, iou, R)
+    H, W = masks1.shape[1:]
+    s1 = [structure_image(rgb1[v], masks1[v]) for v in range(len(vb))] if rgb1 is not None else None
+    hyps = []  # (frame, view, score, R)
     for t in frames:
         m0 = demo.mask[t] > 0
         if m0.sum() < 10:
             continue
         Rd = quat_to_mat(ingested.cam_pose[t, 3:] / np.linalg.norm(ingested.cam_pose[t, 3:]))
+        s0 = structure_image(demo.rgb[t], m0) if s1 is not None else None
         cands = []
         for v in range(len(vb)):
             for iou, A in silhouette_alignments(m0, masks1[v]):
-                cands.append((iou, v, A))
+                score = iou
+                if s1 is not None:
+                    w = cv2.warpAffine(s0, A, (W, H))
+                    score = iou * (0.5 + 0.5 * max(_ncc(w, s1[v], masks1[v]), 0.0))
+                cands.append((score, v, A))
         cands.sort(key=lambda x: -x[0])
         for iou, v, A in cands[:2 * cfg.pool_views]:
             theta = float(np.arctan2(A[1, 0], A[0, 0]))
@@ -329,7 +348,7 @@ def select_views(demo, ingested, frames, vb, masks1, cfg: TransferConfig) -> dic
         if score > best_score:
             best, best_score = Rh, score
     out: dict = {}
-    for t, v, iou, R in sorted(hyps, key=lambda h: -h[2]):
+    for t, v, _score, R in sorted(hyps, key=lambda h: -h[2]):
         if _angle(R, best) < cfg.consensus_deg and v not in out.setdefault(t, []) and len(out[t]) < cfg.top_views:
             out[t].append(v)
     return {t: vs for t, vs in out.items() if vs}
@@ -407,7 +426,7 @@ def transfer_to_object(demo, ingested, asset, cfg: TransferConfig | None = None,
     pts = {f: [] for f in ingested.contacts}
     conf = {f: [] for f in ingested.contacts}
     t1 = time.perf_counter()
-    chosen = select_views(demo, ingested, frames, vb, masks1, cfg)
+    chosen = select_views(demo, ingested, frames, vb, masks1, cfg, rgb1)
     for t in frames:
         m0 = demo.mask[t] > 0
         here = {f: _project(c["position"], demo.intrinsics[t], ingested.cam_pose[t]) for f, c in ingested.contacts.items()
