@@ -622,7 +622,7 @@ def adapt_job(cfg: AdaptConfig, hand: str | None, hand_file: str | None, objects
         inputs = [o["object"] for o in group] + [o["contacts"] for o in group] + ([hand_file] if hand_file else [])
         shards.append(Shard(key=f"{name}/{g // step:05d}", args=args, inputs=tuple(inputs),
                             outputs=tuple(args["outputs"] if out_of is not None else [args["output"]]),
-                            size=len(group) * cfg.num, gpu=True))
+                            size=len(group) * cfg.num, gpu=1.0))
     return StageJob(name="adapt", settings={"adapt": to_dict(cfg)}, shards=tuple(shards), fn=adapt_shard, unit="grasps")
 
 

@@ -79,9 +79,12 @@ device_option = click.option("--device", default=None, help="Warp device (defaul
 
 
 def executor_options(fn):
+    fn = click.option("--workers", type=click.IntRange(1, 1024), default=None,
+                      help="Worker processes with --executor processes (default: one per core).")(fn)
     fn = click.option("--address", default=None, help="Ray cluster head HOST:PORT (or 'auto'), with --executor ray.")(fn)
-    return click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
-                        help="Run the shards here, one after the other, or as tasks on a Ray cluster.")(fn)
+    return click.option("--executor", type=click.Choice(["local", "processes", "ray"]), default="local", show_default=True,
+                        help="Run the shards here one after the other, in worker processes of this machine, or as tasks on "
+                             "a Ray cluster.")(fn)
 
 
 def _quiet_stdout():
@@ -163,7 +166,7 @@ def _run_options(fn):
 @device_option
 @executor_options
 @json_option
-def run_cmd(out, seed, categories, hands, sets, restart, from_stage, device, executor, address, as_json, **opts):
+def run_cmd(out, seed, categories, hands, sets, restart, from_stage, device, executor, address, workers, as_json, **opts):
     """Main job over a run directory: objects of every category, hands, USD assets; contacts,
     adapted grasps, their verification in Newton, a scene of each object's best verified grasp and a
     viewer page per hand; RGB-D views of every object; then a summary.
@@ -191,7 +194,7 @@ def run_cmd(out, seed, categories, hands, sets, restart, from_stage, device, exe
     check_output(out, "folder")
     log = (lambda s: None) if as_json else (lambda s: click.echo(s, err=True))
     with _quiet_stdout():
-        summary = run_pipeline(out, settings, device=device, executor=make_executor(executor, address),
+        summary = run_pipeline(out, settings, device=device, executor=make_executor(executor, address, workers),
                                progress=_progress(as_json), restart=restart, from_stage=from_stage, log=log)
     lines = [f"run {out}: {summary['objects']['count']} objects ({summary['objects']['written']} written, "
              f"{summary['objects']['kept']} kept) of {len(summary['categories'])} categories, {len(summary['hands'])} hands"]
@@ -369,7 +372,7 @@ def objects_categories(as_json):
 @restart_option
 @executor_options
 @json_option
-def objects_generate(category, out, restart, executor, address, as_json, **opts):
+def objects_generate(category, out, restart, executor, address, workers, as_json, **opts):
     """Generate COUNT objects of a category (deterministic per seed and index; resumable)."""
     from .jobs import make_executor
     from .objects import ObjectsConfig, generate_batch
@@ -378,7 +381,7 @@ def objects_generate(category, out, restart, executor, address, as_json, **opts)
     check_output(out, "folder")
     with _quiet_stdout():
         recs = generate_batch(category, cfg.count, cfg.seed, out, start=cfg.start, progress=_progress(as_json),
-                              executor=make_executor(executor, address), restart=restart)
+                              executor=make_executor(executor, address, workers), restart=restart)
     written = sum(r["status"] == "written" for r in recs)
     _emit(as_json, {"category": category, "seed": cfg.seed, "out": out, "written": written, "kept": len(recs) - written, "objects": recs},
           f"{category}: wrote {written}, kept {len(recs) - written} objects in {out}")
@@ -539,7 +542,7 @@ def _transfer_options(fn):
 @restart_option
 @executor_options
 @json_option
-def transfer_cmd(demo, objects, out, sets, device, restart, executor, address, as_json, **opts):
+def transfer_cmd(demo, objects, out, sets, device, restart, executor, address, workers, as_json, **opts):
     """Carry the demo's fingertip contacts to new objects (2D matching against renders, back-projection,
     3D clustering): K candidates per fingertip with confidences, a contacts file per object."""
     from .jobs import make_executor
@@ -549,7 +552,7 @@ def transfer_cmd(demo, objects, out, sets, device, restart, executor, address, a
     paths = _usd_files(objects)
     check_output(out, "folder", inputs=(demo, *paths))
     with _quiet_stdout():
-        s = transfer_files(demo, paths, out, cfg, device=device, executor=make_executor(executor, address),
+        s = transfer_files(demo, paths, out, cfg, device=device, executor=make_executor(executor, address, workers),
                            progress=_progress(as_json), restart=restart)
     lines = [f"transferred {demo} to {len(s['objects'])} objects in {out} ({s['transferred']} new, {s['kept']} kept; "
              f"{s['objects_per_s']} objects/s, matcher {s['matcher']})"]
@@ -593,7 +596,7 @@ def _adapt_options(fn):
 @restart_option
 @executor_options
 @json_option
-def adapt_cmd(hand, objects, contacts, sets, device, annotations, out, restart, executor, address, as_json, **opts):
+def adapt_cmd(hand, objects, contacts, sets, device, annotations, out, restart, executor, address, workers, as_json, **opts):
     """Optimise NUM grasps per object against its contact candidates (physics-informed adaptation)."""
     from .adapt import AdaptConfig, adapt_files
     from .jobs import make_executor
@@ -602,7 +605,7 @@ def adapt_cmd(hand, objects, contacts, sets, device, annotations, out, restart, 
     check_output(out, "file", (".npz",), inputs=(*objects, *contacts))
     with _quiet_stdout():
         s = adapt_files(hand, list(objects), list(contacts), None, out, device=device, config=cfg, annotations=annotations,
-                        executor=make_executor(executor, address), progress=_progress(as_json), restart=restart)
+                        executor=make_executor(executor, address, workers), progress=_progress(as_json), restart=restart)
     lines = [f"wrote {s['grasps']} {s['hand']} grasps to {out} in {s['seconds']} s ({s['grasps_per_s']} grasps/s on {s['device']})",
              f"  median contact distance {_mm(s['contact_distance_mm'])}, target distance {_mm(s['target_distance_mm'])}, "
              f"penetration {_mm(s['penetration_mm'])}, energy {s['energy_initial']:.2f} -> {s['energy']:.3f}; "
@@ -634,7 +637,7 @@ def _verify_options(fn):
 @restart_option
 @executor_options
 @json_option
-def verify_cmd(grasps, out, sets, device, hand, record, clamp, restart, executor, address, as_json, **opts):
+def verify_cmd(grasps, out, sets, device, hand, record, clamp, restart, executor, address, workers, as_json, **opts):
     """Verify a grasp set in a batched Newton simulation: six pushes, functional and avoidance checks."""
     from .jobs import make_executor
     from .verify import VerifyConfig, verify_grasp_set
@@ -647,7 +650,7 @@ def verify_cmd(grasps, out, sets, device, hand, record, clamp, restart, executor
     check_output(out, "file", (".npz",), inputs=(grasps,))
     with _quiet_stdout():
         s = verify_grasp_set(grasps, out, cfg, device=device, hand=hand, record=rec, restart=restart,
-                             progress=_progress(as_json), executor=make_executor(executor, address), clamp=clamp, warn=_warn)
+                             progress=_progress(as_json), executor=make_executor(executor, address, workers), clamp=clamp, warn=_warn)
     lines = [f"verified {s['grasps']} grasps into {out}: {s['success']} succeed (stable {s['stable']}, functional "
              f"{s['functional']}, avoidance contact {s['avoid_contact']}); {s['grasps_per_s']} grasps/s on {s['device']}"]
     if s["ejected"]:
@@ -675,7 +678,7 @@ def _render_options(fn):
 @restart_option
 @executor_options
 @json_option
-def render_cmd(objects, sets, device, out, restart, executor, address, as_json, **opts):
+def render_cmd(objects, sets, device, out, restart, executor, address, workers, as_json, **opts):
     """Render RGB-D views (depth, RGB, part masks, normals, point samples) into a resumable dataset."""
     from .jobs import make_executor
     from .render import RenderConfig, render_dataset
@@ -684,7 +687,7 @@ def render_cmd(objects, sets, device, out, restart, executor, address, as_json, 
     paths = _usd_files(objects)
     check_output(out, "folder", inputs=paths)
     with _quiet_stdout():
-        s = render_dataset(paths, out, cfg, device=device, progress=_progress(as_json), executor=make_executor(executor, address),
+        s = render_dataset(paths, out, cfg, device=device, progress=_progress(as_json), executor=make_executor(executor, address, workers),
                            restart=restart)
     _emit(as_json, s, f"{s['views']} views of {len(paths)} objects in {out} ({s['rendered']} rendered, {s['kept']} kept; "
                       f"{s['images_per_s']} images/s on {s['device']})")

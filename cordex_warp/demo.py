@@ -458,7 +458,7 @@ def demos_job(cfg: DemoConfig, categories, folder_of):
 
     return StageJob(name="demos", settings={"demo": to_dict(cfg)}, unit="demos", fn=demo_shard, shards=tuple(
         Shard(key=c, args={"category": c, "out": folder_of(c)}, outputs=tuple(os.path.join(folder_of(c), f) for f in DEMO_OUTPUTS),
-              gpu=True) for c in categories))
+              gpu=1 / 16) for c in categories))
 
 
 __all__ = ["AUTHORED", "Demo", "DemoConfig", "demos_job", "IngestedDemo", "authored_contacts", "ingest", "make_demo", "recover_scale", "DEMO_SEED"]

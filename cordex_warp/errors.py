@@ -15,6 +15,9 @@ class CordexError(ValueError):
         self.problem = problem
         super().__init__(f"{self.subject}: {problem}")
 
+    def __reduce__(self):  # crosses process boundaries (executors) whole
+        return (CordexError, (self.subject, self.problem))
+
 
 def read_versioned_json(path: str, fmt: str, version: int, what: str) -> dict:
     """Read a cordex JSON file, checking its ``format`` tag and that its ``version`` is known."""

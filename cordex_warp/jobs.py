@@ -50,6 +50,7 @@ class Status(Choice):
 
 class ExecutorKind(Choice):
     LOCAL = "local"
+    PROCESSES = "processes"
     RAY = "ray"
 
 
@@ -63,7 +64,7 @@ class Shard:
     inputs: tuple = ()  # files it reads
     outputs: tuple = ()  # files it writes (all of them, every time)
     size: int = 1  # work items, for progress (objects, grasps, views)
-    gpu: bool = False  # benefits from a GPU (Ray: requests one where the cluster has any)
+    gpu: float = 0.0  # share of a GPU it uses (Ray requests it where the cluster has GPUs): 1 for big batches, less to share one
 
     @property
     def args_hash(self) -> str:
@@ -302,6 +303,46 @@ class LocalExecutor:
             yield s, _run_here(job, s, ShardContext(root, device))
 
 
+def _process_shard(fn, shard: Shard, settings: dict, root: str, device, stage: str) -> dict:
+    """A worker process's shard: like the local executor's, in another process."""
+    job = StageJob(name=stage, settings=settings, shards=(shard,), fn=fn)
+    return _run_here(job, shard, ShardContext(root, device))
+
+
+class ProcessExecutor:
+    """Shards in parallel worker processes of this machine (``workers``, default: one per core);
+    they write their outputs in place, this process records them. Shards that use a whole GPU run
+    one per GPU at a time; lighter ones (transfer) share it."""
+
+    kind = ExecutorKind.PROCESSES
+
+    def __init__(self, workers: int | None = None):
+        self.workers = max(1, int(workers or os.cpu_count() or 1))
+
+    def run(self, job: StageJob, shards: list, root: str, device) -> Iterator[tuple]:
+        import multiprocessing
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+        gpus = 0
+        if device is None or str(device).startswith("cuda"):
+            import warp as wp
+
+            gpus = len(wp.get_cuda_devices()) if wp.is_cuda_available() else 0
+        todo, running = list(shards), {}
+        with ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            while todo or running:
+                while todo and len(running) < self.workers:
+                    share = sum(s.gpu for s in running.values()) if gpus else 0.0
+                    if gpus and todo[0].gpu > 0 and running and share + todo[0].gpu > gpus + 1e-9:
+                        break  # the GPU is full: wait for a shard to finish
+                    s = todo.pop(0)
+                    running[pool.submit(_process_shard, job.fn, s, job.settings, root, device, job.name)] = s
+                done, _ = wait(list(running), return_when=FIRST_COMPLETED)
+                for f in done:
+                    s = running.pop(f)
+                    yield s, f.result()
+
+
 def _ray_shard(fn, shard: Shard, settings: dict, root: str, inputs: dict, device, stage: str) -> dict:
     """A Ray task: materialise the inputs in a private tree mirroring the root, run, return the outputs."""
     import tempfile
@@ -367,15 +408,15 @@ class RayExecutor:
         while todo or running:
             while todo and len(running) < limit:
                 s = todo.pop(0)
-                want_gpu = s.gpu and gpus
+                want_gpu = s.gpu > 0 and gpus
                 dev = device if device else None
-                if s.gpu and not want_gpu:
+                if s.gpu > 0 and not want_gpu:
                     dev = "cpu"
                 inputs = {}
                 for rel in s.inputs:
                     with open(os.path.join(root, rel), "rb") as f:
                         inputs[rel] = f.read()
-                ref = task.options(num_cpus=1, num_gpus=1 if want_gpu else 0, max_retries=self.max_retries,
+                ref = task.options(num_cpus=1, num_gpus=float(s.gpu) if want_gpu else 0, max_retries=self.max_retries,
                                    name=f"cordex:{job.name}").remote(job.fn, s, job.settings, root, inputs, dev, job.name)
                 running[ref] = s
             ready, _ = ray.wait(list(running), num_returns=1)
@@ -406,12 +447,16 @@ def _reachable(address: str, timeout: float = 5.0):
         raise CordexError(f"--address {address}", f"no Ray cluster answers there ({e.strerror or e})") from None
 
 
-def make_executor(kind, address: str | None = None):
+def make_executor(kind, address: str | None = None, workers: int | None = None):
     kind = ExecutorKind(kind)
     if kind is ExecutorKind.RAY:
         return RayExecutor(address)
     if address:
         raise CordexError(f"--address {address}", "only with --executor ray")
+    if kind is ExecutorKind.PROCESSES:
+        return ProcessExecutor(workers)
+    if workers:
+        raise CordexError(f"--workers {workers}", "only with --executor processes")
     return LocalExecutor()
 
 
@@ -590,5 +635,6 @@ def ignore_sigpipe():  # pragma: no cover - CLI nicety
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)
 
 
-__all__ = ["Shard", "StageJob", "ShardContext", "Ledger", "RootLock", "LocalExecutor", "RayExecutor", "make_executor",
+__all__ = ["Shard", "StageJob", "ShardContext", "Ledger", "RootLock", "LocalExecutor", "ProcessExecutor", "RayExecutor",
+           "make_executor",
            "run_stage", "StageResult", "Status", "ExecutorKind", "tqdm_progress", "stage_progress", "HASHES"]

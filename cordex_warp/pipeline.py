@@ -238,7 +238,7 @@ def _object_jobs(run: RunDir, s: RunSettings) -> dict:
                     "object_id": i, "indices": list(range(s.adapt.num)), "batch": batch, "record": [], "recordings": {},
                     "output": f"verify/{h}/{i}.npz"}
             vshards.append(Shard(key=f"{h}/{i}", args=args, inputs=(g, reg[i]["path"], f"hands/{h}.usda"),
-                                 outputs=(args["output"],), size=s.adapt.num, gpu=True))
+                                 outputs=(args["output"],), size=s.adapt.num, gpu=1.0))
     jobs["verify"] = verify_job(s.verify, vshards)
     sshards = []
     for h in hands:

@@ -349,7 +349,7 @@ def render_job(cfg: RenderConfig, objects: list[dict], folder: str = "") -> "Sta
             out = os.path.join(folder, o["id"], f"views_{c // cfg.shard_size:05d}.npz")
             shards.append(Shard(key=f"{o['id']}/{c // cfg.shard_size:05d}",
                                 args={"object": o["object"], "object_id": o["id"], "first_view": c, "views": n, "output": out},
-                                inputs=(o["object"],), outputs=(out,), size=n, gpu=True))
+                                inputs=(o["object"],), outputs=(out,), size=n, gpu=1.0))
     return StageJob(name="render", settings={"render": to_dict(cfg)}, shards=tuple(shards), fn=render_shard, unit="views")
 
 

@@ -519,7 +519,7 @@ def transfer_job(cfg: TransferConfig, demo_of, objects: list[dict], out_of) -> "
         demo = demo_of(o.get("category"))
         args = {"demo": demo, "object": o["object"], "object_id": o["id"], "output": out_of(o["id"])}
         shards.append(Shard(key=o["id"], args=args, inputs=tuple([o["object"]] + [os.path.join(demo, f) for f in DEMO_FILES]),
-                            outputs=(args["output"],), gpu=True))
+                            outputs=(args["output"],), gpu=1 / 16))  # a few renders, then CPU matching: many share a GPU
     return StageJob(name="transfer", settings={"transfer": to_dict(cfg)}, shards=tuple(shards), fn=transfer_shard, unit="objects")
 
 

@@ -741,7 +741,7 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
                     "clamp": bool(clamp)}
             inputs = [args["grasps"], args["object"], args["hand_usd"]] + ([args["hand_file"]] if hand_file else [])
             shards.append(Shard(key=f"{b:05d}", args=args, inputs=tuple(dict.fromkeys(inputs)),
-                                outputs=(args["output"], *recs.values()), size=len(idx), gpu=True))
+                                outputs=(args["output"], *recs.values()), size=len(idx), gpu=1.0))
         job = verify_job(cfg, shards)
         hint = "rerun with --restart or pick another --out"
         check_settings(led, job, hint)  # before anything is written

@@ -238,3 +238,16 @@ def test_scenes_show_each_objects_best_verified_grasp(reference):
         assert gs.object_ids == [oid] and len(gs) == 2
     page = open(reference / "views" / "inspire.html").read()
     assert all(oid in page for oid in man["objects"])  # one page, every object (one at a time)
+
+
+def test_process_executor_gives_the_local_bytes(reference, tmp_path, device, on_cpu):
+    run = tmp_path / "run"
+    s = json.loads(cordex("run", "--out", run, *ARGS, "--device", device, "--executor", "processes", "--workers", "2",
+                          "--json").stdout)
+    assert all(v["ran"] == v["shards"] for v in s["stages"].values())
+    ref, got = artefacts(reference), artefacts(run)
+    assert sorted(ref) == sorted(got)
+    if on_cpu:
+        assert [f for f in ref if ref[f] != got[f]] == []
+    r = cordex("run", "--out", tmp_path / "x", "--workers", "2", check=False)
+    assert r.returncode == 2 and "only with --executor processes" in r.stderr
