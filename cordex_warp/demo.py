@@ -393,7 +393,7 @@ def make_demo(category: str, out: str, frames: int = 12, width: int = 256, heigh
     radius = float(np.linalg.norm(asset.vertices, axis=1).max())
     # a hand-held camera: an arc around the front and both sides, at varying heights
     az = np.linspace(-2.2, 2.2, frames) + rng.normal(0, 0.05, frames)
-    el = 0.35 * np.sin(np.linspace(0, 2 * np.pi, frames)) + 0.25
+    el = 0.5 * np.sin(np.linspace(0, 2 * np.pi, frames)) + 0.35  # from a little below to well above: tops show too
     dist = 2.4 * radius / np.tan(np.deg2rad(22.5)) * rng.uniform(0.95, 1.05, frames) / 2
     eyes = np.stack([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)], 1) * dist[:, None]
     look = rng.normal(0, 0.005, (frames, 3))
