@@ -28,14 +28,21 @@ def read_versioned_json(path: str, fmt: str, version: int, what: str) -> dict:
             d = json.load(f)
     except (OSError, ValueError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
         raise CordexError(path, f"cannot read {what}: {str(e).splitlines()[0][:160]}") from None
+    return check_format(path, d, fmt, version, what)
+
+
+def check_format(path: str, d, fmt: str, version: int, what: str) -> dict:
+    """``d`` if it is a dict tagged ``"format": fmt`` with a ``version`` this cordex reads; else an
+    error naming ``path`` (every versioned file of the framework: JSON, manifests, .npz metadata)."""
     if not isinstance(d, dict) or d.get("format") != fmt:
-        raise CordexError(path, f"not a {what} (need \"format\": \"{fmt}\")")
+        raise CordexError(path, f"not a cordex {what} (need \"format\": \"{fmt}\")")
     try:
         v = int(d.get("version", 0))
     except (TypeError, ValueError):
-        raise CordexError(path, f"bad version {d.get('version')!r}") from None
+        raise CordexError(path, f"bad {what} version {d.get('version')!r}") from None
     if v > version:
-        raise CordexError(path, f"{what} version {v} is newer than this cordex ({version})")
+        raise CordexError(path, f"written by a newer cordex ({what} version {v}, this cordex reads up to {version}); "
+                                f"upgrade cordex-warp")
     return d
 
 

@@ -38,7 +38,7 @@ from typing import Callable, Iterator
 
 from . import __version__
 from .config import Choice, settings_hash
-from .errors import CordexError
+from .errors import CordexError, check_format
 from .npz_io import is_temp_name, sha256_file, write_bytes_atomic, write_json_atomic
 
 
@@ -272,15 +272,7 @@ def read_manifest(path: str, fmt: str, version: int, what: str) -> dict:
                                 f"copy, or start again in another folder") from None
     except OSError as e:
         raise CordexError(path, f"cannot read the {what} manifest ({e.strerror})") from None
-    if not isinstance(data, dict) or data.get("format") != fmt:
-        raise CordexError(path, f"not a cordex {what} manifest (need \"format\": \"{fmt}\")")
-    try:
-        v = int(data.get("version", 0))
-    except (TypeError, ValueError):
-        raise CordexError(path, f"bad {what} version {data.get('version')!r}") from None
-    if v > version:
-        raise CordexError(path, f"written by a newer cordex ({what} version {v}, this cordex reads up to {version}); "
-                                f"upgrade cordex-warp to resume it")
+    check_format(path, data, fmt, version, f"{what} manifest")
     if not isinstance(data.get("stages", {}), dict):
         raise CordexError(path, f"the {what} manifest's 'stages' is not a mapping")
     return data

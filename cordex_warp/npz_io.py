@@ -106,12 +106,6 @@ def load_npz_with_meta(path: str, keys, fmt: str, version: int, what: str) -> tu
         raise
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as e:
         raise CordexError(path, f"not a readable {what} ({str(e).splitlines()[0][:160] if str(e) else type(e).__name__})") from None
-    if not isinstance(meta, dict) or meta.get("format") != fmt:
-        raise CordexError(path, f"not a cordex {what}")
-    try:
-        v = int(meta.get("version", 0))
-    except (TypeError, ValueError):
-        raise CordexError(path, f"bad {what} version {meta.get('version')!r}") from None
-    if v > version:
-        raise CordexError(path, f"{what} version {v} is newer than this cordex ({version}); upgrade cordex-warp")
-    return meta, arrays
+    from .errors import check_format
+
+    return check_format(path, meta, fmt, version, what), arrays
