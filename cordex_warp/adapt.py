@@ -585,7 +585,8 @@ def adapt_shard(ctx, shard, settings) -> dict:
     ad = Adapter(hand, assets, sets, device, cfg)
     res = ad.run(cfg.num)
     seconds = time.perf_counter() - t0
-    meta = {"hand": hand.name, "hand_source": "builtin" if a.get("hand") else ctx.path(a["hand_file"]),
+    # where the hand came from (the user's file; the shard's own copy is a snapshot of it)
+    meta = {"hand": hand.name, "hand_source": "builtin" if a.get("hand") else ctx.path(a.get("hand_source") or a["hand_file"]),
             "actuated": list(hand.actuated), "joints": hand.joint_names, "fingers": list(hand.fingers), "terms": list(TERMS),
             "hand_point_links": [hand.links[i].name for i in hand.points.link],
             "objects": [{"id": o["id"], "name": asset.name, "path": p, "sha256": sha256_file(p)}
@@ -602,7 +603,7 @@ def adapt_shard(ctx, shard, settings) -> dict:
 
 
 def adapt_job(cfg: AdaptConfig, hand: str | None, hand_file: str | None, objects: list[dict], out_of=None,
-              output_of=None) -> "StageJob":  # noqa: F821
+              output_of=None, hand_source: str | None = None) -> "StageJob":  # noqa: F821
     """The Adapt stage's job: ``objects`` (``id``, ``object``, ``contacts``, relative to the root) in
     groups of ``cfg.objects_per_shard``, in the given order; each shard writes ``out_of(id)`` per
     object, or ``output_of(group index)`` for the group."""
@@ -614,7 +615,7 @@ def adapt_job(cfg: AdaptConfig, hand: str | None, hand_file: str | None, objects
     step = cfg.objects_per_shard
     for g in range(0, len(objects), step):
         group = objects[g:g + step]
-        args = {"hand": hand, "hand_file": hand_file, "objects": group}
+        args = {"hand": hand, "hand_file": hand_file, "hand_source": hand_source, "objects": group}
         if out_of is not None:
             args["outputs"] = [out_of(o["id"]) for o in group]
         else:
@@ -681,18 +682,18 @@ def adapt_files(hand_name: str, object_paths: list[str], contact_paths: list[str
         if restart:
             led.forget("adapt")
         hand_file = None
-        if hand_name not in BUILTIN:
+        if hand_name not in BUILTIN:  # the hand as this call loaded it: a changed hand file changes this input
             hand_file = f"{hand.name}.usda"
-            if not os.path.exists(os.path.join(parts, hand_file)):
-                export_hand(hand, "usd", os.path.join(parts, hand_file))
+            export_hand(hand, "usd", os.path.join(parts, hand_file))
         objects = [{"id": i, "object": os.path.relpath(os.path.abspath(p), led.root),
                     "contacts": os.path.relpath(os.path.abspath(c), led.root)} for i, p, c in zip(ids, object_paths, contact_paths)]
         job = adapt_job(cfg, hand.name if hand_name in BUILTIN else None, hand_file, objects,
-                        output_of=lambda g: os.path.join("shards", f"group_{g:05d}.npz"))
+                        output_of=lambda g: os.path.join("shards", f"group_{g:05d}.npz"),
+                        hand_source=None if hand_name in BUILTIN else os.path.relpath(os.path.abspath(hand_name), led.root))
         res = run_stage(led, job, executor, device, progress, redo_hint="rerun with --restart")
         merged = GraspSet.concat([GraspSet.load(os.path.join(parts, s.outputs[0])) for s in job.shards])
         merged.save(out)
-    shutil.rmtree(parts, ignore_errors=True)
+        shutil.rmtree(parts, ignore_errors=True)  # while the lock is held: nobody starts there in between
     seconds = time.time() - t0
     s = grasp_summary(merged, hand)
     per_object = [{"object": i, **grasp_summary(merged.select(merged.of_object(i)), hand)} for i in ids]

@@ -82,7 +82,9 @@ def executor_options(fn):
     fn = click.option("--workers", type=click.IntRange(1, 1024), default=None,
                       help="Worker processes with --executor processes (default: one per core).")(fn)
     fn = click.option("--address", default=None, help="Ray cluster head HOST:PORT (or 'auto'), with --executor ray.")(fn)
-    return click.option("--executor", type=click.Choice(["local", "processes", "ray"]), default="local", show_default=True,
+    from .jobs import ExecutorKind
+
+    return click.option("--executor", type=click.Choice([e.value for e in ExecutorKind]), default="local", show_default=True,
                         help="Run the shards here one after the other, in worker processes of this machine, or as tasks on "
                              "a Ray cluster.")(fn)
 
@@ -194,7 +196,7 @@ def run_cmd(out, seed, categories, hands, sets, restart, from_stage, device, exe
     check_output(out, "folder")
     log = (lambda s: None) if as_json else (lambda s: click.echo(s, err=True))
     with _quiet_stdout():
-        summary = run_pipeline(out, settings, device=device, executor=make_executor(executor, address, workers),
+        summary = run_pipeline(out, settings, device=device, executor=make_executor(executor, address, workers, device),
                                progress=_progress(as_json), restart=restart, from_stage=from_stage, log=log)
     lines = [f"run {out}: {summary['objects']['count']} objects ({summary['objects']['written']} written, "
              f"{summary['objects']['kept']} kept) of {len(summary['categories'])} categories, {len(summary['hands'])} hands"]
@@ -552,7 +554,7 @@ def transfer_cmd(demo, objects, out, sets, device, restart, executor, address, w
     paths = _usd_files(objects)
     check_output(out, "folder", inputs=(demo, *paths))
     with _quiet_stdout():
-        s = transfer_files(demo, paths, out, cfg, device=device, executor=make_executor(executor, address, workers),
+        s = transfer_files(demo, paths, out, cfg, device=device, executor=make_executor(executor, address, workers, device),
                            progress=_progress(as_json), restart=restart)
     lines = [f"transferred {demo} to {len(s['objects'])} objects in {out} ({s['transferred']} new, {s['kept']} kept; "
              f"{s['objects_per_s']} objects/s, matcher {s['matcher']})"]
@@ -605,7 +607,7 @@ def adapt_cmd(hand, objects, contacts, sets, device, annotations, out, restart, 
     check_output(out, "file", (".npz",), inputs=(*objects, *contacts))
     with _quiet_stdout():
         s = adapt_files(hand, list(objects), list(contacts), None, out, device=device, config=cfg, annotations=annotations,
-                        executor=make_executor(executor, address, workers), progress=_progress(as_json), restart=restart)
+                        executor=make_executor(executor, address, workers, device), progress=_progress(as_json), restart=restart)
     lines = [f"wrote {s['grasps']} {s['hand']} grasps to {out} in {s['seconds']} s ({s['grasps_per_s']} grasps/s on {s['device']})",
              f"  median contact distance {_mm(s['contact_distance_mm'])}, target distance {_mm(s['target_distance_mm'])}, "
              f"penetration {_mm(s['penetration_mm'])}, energy {s['energy_initial']:.2f} -> {s['energy']:.3f}; "
@@ -650,7 +652,7 @@ def verify_cmd(grasps, out, sets, device, hand, record, clamp, restart, executor
     check_output(out, "file", (".npz",), inputs=(grasps,))
     with _quiet_stdout():
         s = verify_grasp_set(grasps, out, cfg, device=device, hand=hand, record=rec, restart=restart,
-                             progress=_progress(as_json), executor=make_executor(executor, address, workers), clamp=clamp, warn=_warn)
+                             progress=_progress(as_json), executor=make_executor(executor, address, workers, device), clamp=clamp, warn=_warn)
     lines = [f"verified {s['grasps']} grasps into {out}: {s['success']} succeed (stable {s['stable']}, functional "
              f"{s['functional']}, avoidance contact {s['avoid_contact']}); {s['grasps_per_s']} grasps/s on {s['device']}"]
     if s["ejected"]:
@@ -687,7 +689,7 @@ def render_cmd(objects, sets, device, out, restart, executor, address, workers, 
     paths = _usd_files(objects)
     check_output(out, "folder", inputs=paths)
     with _quiet_stdout():
-        s = render_dataset(paths, out, cfg, device=device, progress=_progress(as_json), executor=make_executor(executor, address, workers),
+        s = render_dataset(paths, out, cfg, device=device, progress=_progress(as_json), executor=make_executor(executor, address, workers, device),
                            restart=restart)
     _emit(as_json, s, f"{s['views']} views of {len(paths)} objects in {out} ({s['rendered']} rendered, {s['kept']} kept; "
                       f"{s['images_per_s']} images/s on {s['device']})")

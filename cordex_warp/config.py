@@ -119,6 +119,8 @@ def check_field(cls, name: str, value, label: str | None = None):
             if not isinstance(value, dict):
                 raise CordexError(subject, "must be a mapping")
             value = dict(value)
+    except CordexError:
+        raise
     except (TypeError, ValueError) as e:
         raise CordexError(subject, f"not a valid value ({e})") from None
     if isinstance(value, (int, float)) and not isinstance(value, bool):

@@ -17,11 +17,12 @@ written atomically and recorded only once whole, so ``kill -9`` at any
 moment and a re-run give the bytes of an uninterrupted run. One process works in a root at a time
 (:class:`RootLock`).
 
-Executors: :class:`LocalExecutor` (in this process, the default) and :class:`RayExecutor` (each
-shard a Ray task: the task gets its input files as bytes, writes into a private temporary tree
-that mirrors the root's paths, and returns its outputs as bytes, which this process writes and
-records; so the same shards give the same bytes, the cluster needs no shared file system, and a
-task whose worker dies is retried without anything lost or recorded twice).
+Executors: :class:`LocalExecutor` (in this process, the default), :class:`ProcessExecutor`
+(worker processes of this machine, one per core; a shard that uses a whole GPU runs one per GPU
+at a time, lighter ones share it) and :class:`RayExecutor` (each shard a Ray task: the task
+gets its input files as bytes, writes into a private temporary tree that mirrors the root's
+paths, and returns its outputs as bytes, which this process writes and records; so the same
+shards give the same bytes, the cluster needs no shared file system, and a task whose worker dies is retried without anything lost or recorded twice).
 """
 
 from __future__ import annotations
@@ -82,10 +83,12 @@ class StageJob:
     def __post_init__(self):
         keys = [s.key for s in self.shards]
         if len(set(keys)) != len(keys):
-            raise ValueError(f"stage {self.name}: duplicate shard keys")
+            dup = sorted({k for k in keys if keys.count(k) > 1})[0]
+            raise CordexError(f"stage {self.name}", f"two shards of the same work ('{dup}'): an input given twice?")
         outs = [o for s in self.shards for o in s.outputs]
         if len(set(outs)) != len(outs):
-            raise ValueError(f"stage {self.name}: two shards write the same file")
+            dup = sorted({o for o in outs if outs.count(o) > 1})[0]
+            raise CordexError(f"stage {self.name}", f"two shards would write {dup}")
 
 
 class ShardContext:
@@ -108,8 +111,8 @@ class ShardContext:
 class RootLock:
     """An exclusive lock on a job root (``fcntl.flock`` on a lock file): a second process refuses."""
 
-    def __init__(self, path: str, subject: str):
-        self.path, self.subject, self._fd = path, subject, None
+    def __init__(self, path: str, subject: str, on_acquire=None):
+        self.path, self.subject, self._fd, self.on_acquire = path, subject, None, on_acquire
 
     def __enter__(self):
         import fcntl
@@ -128,6 +131,12 @@ class RootLock:
         os.ftruncate(fd, 0)
         os.write(fd, str(os.getpid()).encode())
         self._fd = fd
+        if self.on_acquire is not None:
+            try:
+                self.on_acquire()
+            except BaseException:
+                self.__exit__()
+                raise
         return self
 
     def __exit__(self, *exc):
@@ -202,8 +211,15 @@ class Ledger:
             led.data.setdefault("stages", {})
         return led
 
-    def lock(self) -> RootLock:
-        return RootLock(os.path.join(self.root, ".lock"), self.root)
+    def lock(self) -> "RootLock":
+        """The root's lock; the manifest is read again once it is held (another process may have
+        finished a stage since this ledger was read)."""
+        return RootLock(os.path.join(self.root, ".lock"), self.root, on_acquire=self.reload)
+
+    def reload(self):
+        if os.path.exists(self.manifest_path):
+            self.data = read_manifest(self.manifest_path, self.fmt, self.version, self.what)
+            self.data.setdefault("stages", {})
 
     def save(self):
         write_json_atomic(self.manifest_path, self.data)
@@ -233,10 +249,15 @@ class Ledger:
         path = self.journal_path(name)
         os.makedirs(os.path.dirname(path), exist_ok=True)
         with open(path, "ab") as f:
-            if f.tell() > 0:  # cut a torn last line left by a killed run
+            end = f.tell()
+            if end > 0:  # cut a torn last line left by a killed run
                 with open(path, "rb") as r:
-                    data = r.read()
-                if not data.endswith(b"\n"):
+                    r.seek(end - 1)
+                    torn = r.read(1) != b"\n"
+                    if torn:
+                        r.seek(0)
+                        data = r.read()
+                if torn:
                     f.truncate(data.rfind(b"\n") + 1)
             f.write((json.dumps(record, separators=(",", ":")) + "\n").encode())
             f.flush()
@@ -273,8 +294,12 @@ def read_manifest(path: str, fmt: str, version: int, what: str) -> dict:
     except OSError as e:
         raise CordexError(path, f"cannot read the {what} manifest ({e.strerror})") from None
     check_format(path, data, fmt, version, f"{what} manifest")
-    if not isinstance(data.get("stages", {}), dict):
-        raise CordexError(path, f"the {what} manifest's 'stages' is not a mapping")
+    stages = data.get("stages", {})
+    if not isinstance(stages, dict) or not all(isinstance(r, dict) for r in stages.values()):
+        raise CordexError(path, f"the {what} manifest's 'stages' is not a mapping of stage records")
+    for key in ("objects", "hands", "settings"):
+        if key in data and not isinstance(data[key], dict):
+            raise CordexError(path, f"the {what} manifest's '{key}' is not a mapping")
     return data
 
 
@@ -315,23 +340,32 @@ class ProcessExecutor:
         import multiprocessing
         from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-        gpus = 0
-        if device is None or str(device).startswith("cuda"):
+        gpus = []
+        if device is None or str(device) == "cuda":
             import warp as wp
 
-            gpus = len(wp.get_cuda_devices()) if wp.is_cuda_available() else 0
+            gpus = [str(d) for d in wp.get_cuda_devices()] if wp.is_cuda_available() else []
+        elif str(device).startswith("cuda"):
+            gpus = [str(device)]  # the one GPU the user named
+        load = {g: 0.0 for g in gpus}
         todo, running = list(shards), {}
         with ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             while todo or running:
                 while todo and len(running) < self.workers:
-                    share = sum(s.gpu for s in running.values()) if gpus else 0.0
-                    if gpus and todo[0].gpu > 0 and running and share + todo[0].gpu > gpus + 1e-9:
-                        break  # the GPU is full: wait for a shard to finish
-                    s = todo.pop(0)
-                    running[pool.submit(_process_shard, job.fn, s, job.settings, root, device, job.name)] = s
+                    s = todo[0]
+                    dev = device
+                    if gpus and s.gpu > 0:  # the least loaded GPU, if this shard's share still fits on it
+                        g = min(gpus, key=lambda k: load[k])
+                        if load[g] > 0 and load[g] + s.gpu > 1 + 1e-9:
+                            break  # every GPU is full: wait for a shard to finish
+                        dev, load[g] = g, load[g] + s.gpu
+                    todo.pop(0)
+                    running[pool.submit(_process_shard, job.fn, s, job.settings, root, dev, job.name)] = (s, dev)
                 done, _ = wait(list(running), return_when=FIRST_COMPLETED)
                 for f in done:
-                    s = running.pop(f)
+                    s, dev = running.pop(f)
+                    if dev in load:
+                        load[dev] -= s.gpu
                     yield s, f.result()
 
 
@@ -366,8 +400,8 @@ class RayExecutor:
 
     kind = ExecutorKind.RAY
 
-    def __init__(self, address: str | None = None, max_retries: int = 3, in_flight: int | None = None):
-        self.address, self.max_retries, self.in_flight = address, max_retries, in_flight
+    def __init__(self, address: str | None = None, device: str | None = None, max_retries: int = 3):
+        self.address, self.device, self.max_retries = address, device, max_retries
         try:
             import ray  # noqa: F401
         except ImportError:
@@ -394,14 +428,15 @@ class RayExecutor:
         if not any(n["Resources"].get("CPU", 0) >= 1 for n in nodes):
             raise CordexError(f"--address {self.address}", "the Ray cluster has no node with a CPU to run tasks on")
         task = ray.remote(_ray_shard)
-        limit = self.in_flight or 2 * cpus
+        limit = 2 * cpus
         todo = list(shards)
         running: dict = {}
         while todo or running:
             while todo and len(running) < limit:
                 s = todo.pop(0)
                 want_gpu = s.gpu > 0 and gpus
-                dev = device if device else None
+                # a device the user named, else each worker's own choice (the driver may have no GPU)
+                dev = self.device
                 if s.gpu > 0 and not want_gpu:
                     dev = "cpu"
                 inputs = {}
@@ -416,11 +451,12 @@ class RayExecutor:
             s = running.pop(ref)
             try:
                 out = ray.get(ref)
-            except ray.exceptions.RayTaskError as e:
+            except ray.exceptions.RayError as e:  # a task's own error, or its worker or objects lost past the retries
                 cause = e.cause if getattr(e, "cause", None) is not None else e
                 if isinstance(cause, CordexError):
                     raise cause from None
-                raise CordexError(f"stage {job.name} shard {s.key}", f"failed on the Ray cluster: {str(cause).splitlines()[-1][:300]}") from None
+                lines = [ln for ln in str(cause).splitlines() if ln.strip()] or [type(cause).__name__]
+                raise CordexError(f"stage {job.name} shard {s.key}", f"failed on the Ray cluster: {lines[-1][:300]}") from None
             yield s, out
 
 
@@ -439,16 +475,17 @@ def _reachable(address: str, timeout: float = 5.0):
         raise CordexError(f"--address {address}", f"no Ray cluster answers there ({e.strerror or e})") from None
 
 
-def make_executor(kind, address: str | None = None, workers: int | None = None):
+def make_executor(kind, address: str | None = None, workers: int | None = None, device: str | None = None):
+    """The executor of ``--executor`` (``device``: the one the user named, for Ray's workers)."""
     kind = ExecutorKind(kind)
+    if workers and kind is not ExecutorKind.PROCESSES:
+        raise CordexError(f"--workers {workers}", "only with --executor processes")
     if kind is ExecutorKind.RAY:
-        return RayExecutor(address)
+        return RayExecutor(address, device)
     if address:
         raise CordexError(f"--address {address}", "only with --executor ray")
     if kind is ExecutorKind.PROCESSES:
         return ProcessExecutor(workers)
-    if workers:
-        raise CordexError(f"--workers {workers}", "only with --executor processes")
     return LocalExecutor()
 
 
@@ -555,8 +592,12 @@ def run_stage(ledger: Ledger, job: StageJob, executor=None, device=None, progres
         stage_rec.setdefault("started", _now())
         stage_rec.setdefault("seconds", 0.0)
         ledger.save()
+    if not pending and stage_rec.get("status") == Status.DONE.value:  # nothing to do: the record stays as it is
+        return StageResult(job.name, {s.key: summaries.get(s.key, {}) for s in job.shards}, 0, len(job.shards), 0, 0.0, 0, [])
     for folder in sorted({os.path.dirname(os.path.join(ledger.root, o)) for s in pending for o in s.outputs}):
         clean_temp_files(folder)
+    # the inputs as they are when the shards start (a file changed while a shard runs is not paired with its outputs)
+    in_sha = {s.key: {rel: HASHES.sha(os.path.join(ledger.root, rel)) for rel in s.inputs} for s in pending}
     bar = (progress if progress and pending else lambda *a, **k: NoProgress())(
         job.name, int(sum(s.size for s in job.shards)), job.unit, int(sum(s.size for s in job.shards if s.key in summaries)))
     t_run, items = 0.0, 0
@@ -571,8 +612,7 @@ def run_stage(ledger: Ledger, job: StageJob, executor=None, device=None, progres
                 if not os.path.isfile(p):
                     raise CordexError(f"stage {job.name} shard {s.key}", f"did not write {rel}")
                 outputs[rel] = HASHES.record(p)
-            rec = {"key": s.key, "args_hash": s.args_hash,
-                   "inputs": {rel: HASHES.sha(os.path.join(ledger.root, rel)) for rel in s.inputs},
+            rec = {"key": s.key, "args_hash": s.args_hash, "inputs": in_sha[s.key],
                    "outputs": outputs, "summary": res.get("summary", {}), "seconds": round(res.get("seconds", 0.0), 4),
                    "device": res.get("device", ""), "finished": _now()}
             if res.get("node"):

@@ -60,6 +60,7 @@ class RunConfig:
         from .hands import list_hands
 
         validate(self)
+        self.hands = tuple(dict.fromkeys(self.hands))
         bad = [h for h in self.hands if h not in list_hands()]
         if bad or not self.hands:
             raise CordexError(f"hand '{bad[0] if bad else ''}'", f"choose among the built-in hands ({', '.join(list_hands())})")
@@ -194,7 +195,7 @@ def _hands_job(s: RunSettings):
         Shard(key=h, args={"hand": h, "output": f"hands/{h}.usda"}, outputs=(f"hands/{h}.usda",)) for h in s.run.hands))
 
 
-def _object_jobs(run: RunDir, s: RunSettings) -> dict:
+def _object_jobs(run: RunDir, s: RunSettings, device) -> dict:
     """The StageJobs after ``objects``, over the registered objects (in id order)."""
     import dataclasses
 
@@ -203,7 +204,7 @@ def _object_jobs(run: RunDir, s: RunSettings) -> dict:
     from .jobs import Shard, StageJob
     from .render import render_job
     from .transfer import transfer_job
-    from .verify import verify_job
+    from .verify import default_batch, verify_job
 
     reg = run.objects
     ids = list(reg)
@@ -219,7 +220,7 @@ def _object_jobs(run: RunDir, s: RunSettings) -> dict:
     jobs["demos"] = demos_job(s.demo, cats, lambda c: f"demos/{c}")
     if s.contacts.source == ContactSource.DEMO:
         tj = transfer_job(s.transfer, lambda c: f"demos/{c}", [{"id": i, "object": reg[i]["path"], "category": reg[i]["category"]}
-                                                               for i in ids], lambda i: f"contacts/{i}.json")
+                                                               for i in ids], lambda i: f"contacts/{i}.json", run.root)
         jobs["contacts"] = dataclasses.replace(tj, name="contacts", settings={"contacts": to_dict(s.contacts), **tj.settings})
     else:
         jobs["contacts"] = StageJob(name="contacts", settings={"contacts": to_dict(s.contacts)}, unit="objects", fn=_contacts_shard,
@@ -229,7 +230,7 @@ def _object_jobs(run: RunDir, s: RunSettings) -> dict:
     adapt = [adapt_job(s.adapt, h, None, objs, out_of=lambda i, h=h: f"grasps/{h}/{i}.npz") for h in hands]
     jobs["adapt"] = StageJob(name="adapt", settings=adapt[0].settings, unit="grasps", fn=adapt[0].fn,
                              shards=tuple(x for j in adapt for x in j.shards))
-    batch = int(s.verify.batch or 8)
+    batch = int(s.verify.batch or default_batch(device))
     vshards = []
     for h in hands:
         for i in ids:
@@ -302,7 +303,7 @@ def run_pipeline(out: str, settings: RunSettings | None = None, device=None, exe
         redo = list(run.stage_names()) if restart else \
             [n for n in downstream(from_stage) if n in run.data["stages"]] if from_stage is not None else []
         enabled = _enabled(s)
-        planned = [_hands_job(s), generate_job(s.objects)] + [j for n, j in _object_jobs(run, s).items() if n in enabled]
+        planned = [_hands_job(s), generate_job(s.objects)] + [j for n, j in _object_jobs(run, s, device).items() if n in enabled]
         for job in planned:  # every stage's settings before anything is written
             if job.name not in redo:
                 check_settings(run.ledger, job, hint.replace("{stage}", job.name))
@@ -331,7 +332,7 @@ def run_pipeline(out: str, settings: RunSettings | None = None, device=None, exe
         run.register_objects(reg)
         run.check_objects()
         run.save()
-        jobs = _object_jobs(run, s)
+        jobs = _object_jobs(run, s, device)
         results = {"hands": hands, "objects": objects}
         for name in ("check", "split", "demos", "contacts", "adapt", "verify", "scenes", "render"):
             if name not in enabled:

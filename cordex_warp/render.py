@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import os
 import time
+import zipfile
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -337,8 +338,9 @@ def _object_seed(object_id: str) -> int:
 
 def render_job(cfg: RenderConfig, objects: list[dict], folder: str = "") -> "StageJob":  # noqa: F821
     """The Render stage's job: per object (``id``, ``object``: relative path) its views in shards of
-    ``shard_size``, written to ``<folder>/<id>/views_NNNNN.npz``; views depend only on (seed,
-    object id, view index), so objects can be added to a dataset."""
+    ``shard_size``, written to ``<folder>/<id>/views_NNNNN.npz``. Cameras, poses and lights depend
+    only on (seed, object id, view index), so objects can be added to a dataset; depth noise and
+    point samples are drawn per shard, from (seed, object id, first view)."""
     from .config import to_dict
     from .jobs import Shard, StageJob
 
@@ -369,8 +371,9 @@ def render_shard(ctx, shard, settings) -> dict:
     oseed = _object_seed(a["object_id"])
     views = _views(cfg, asset, oseed, a["first_view"], a["first_view"] + a["views"])
     t = time.perf_counter()
-    res = renderer.render(views, DepthNoise.preset(cfg.noise.value), seed=(cfg.seed * 1000003 + oseed + a["first_view"]) % (2 ** 31))
-    pts = renderer.sample_points(res, cfg.points, seed=(cfg.seed + oseed + a["first_view"]) % (2 ** 31), method=cfg.sampling.value)
+    noise_seed, point_seed = (int(x) % (2 ** 31) for x in np.random.SeedSequence([cfg.seed, oseed, a["first_view"]]).generate_state(2))
+    res = renderer.render(views, DepthNoise.preset(cfg.noise.value), seed=noise_seed)
+    pts = renderer.sample_points(res, cfg.points, seed=point_seed, method=cfg.sampling.value)
     wp.synchronize_device(renderer.device)
     seconds = time.perf_counter() - t
     n = a["views"]
@@ -405,7 +408,7 @@ def _views(cfg: RenderConfig, asset, object_seed: int, v0: int, v1: int) -> View
 
 def write_dataset_manifest(folder: str, cfg: RenderConfig, job, objects: list[dict], root: str | None = None):
     """``folder/manifest.json``: the index of a finished render dataset (format in :func:`render_dataset`);
-    the job's paths are relative to ``root`` (default: ``folder``), objects' ``path`` absolute."""
+    the job's paths are relative to ``root`` (default: ``folder``); the manifest's are relative to ``folder``."""
     from .config import to_dict
     from .npz_io import write_json_atomic
 
@@ -482,6 +485,11 @@ class RenderDataset:
             raise CordexError(man, "a version 1 render dataset (shards by list order): render it again")
         self.folder, self.meta = folder, d
         self.shards = d.get("shards", [])
+        ok = isinstance(self.shards, list) and all(isinstance(s, dict) and isinstance(s.get("file"), str) and
+                                                   isinstance(s.get("views"), int) and s["views"] >= 0 and "object_id" in s
+                                                   for s in self.shards)
+        if not ok or not isinstance(d.get("objects", []), list):
+            raise CordexError(man, "malformed render dataset manifest (each shard needs file, object_id, views)")
         self.offsets = np.cumsum([0] + [s["views"] for s in self.shards])
         self._cache = (None, None)
 
@@ -502,8 +510,8 @@ class RenderDataset:
             try:
                 with np.load(path, allow_pickle=False) as z:
                     self._cache = (k, {name: z[name] for name in z.files})
-            except (OSError, ValueError, EOFError) as e:
-                raise CordexError(path, f"not a readable render shard ({e})") from None
+            except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+                raise CordexError(path, f"not a readable render shard ({str(e).splitlines()[0][:160]})") from None
         return self._cache[1]
 
     def view(self, i: int) -> dict:

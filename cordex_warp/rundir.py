@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
-import time
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -84,9 +82,14 @@ class RunDir:
     def __init__(self, ledger: Ledger):
         self.ledger = ledger
         self.root = ledger.root
-        d = ledger.data
+        self._defaults()
+
+    def _defaults(self):
+        from .jobs import _now
+
+        d = self.ledger.data
         d.setdefault("cordex_version", __version__)
-        d.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+        d.setdefault("created", _now())
         d.setdefault("settings", {})
         d.setdefault("hands", {})
         d.setdefault("objects", {})
@@ -109,7 +112,14 @@ class RunDir:
         return self.ledger.data
 
     def lock(self):
-        return self.ledger.lock()
+        """The run's lock; run.json is read again once it is held."""
+        from .jobs import RootLock
+
+        def reload():
+            self.ledger.reload()
+            self._defaults()
+
+        return RootLock(os.path.join(self.root, ".lock"), self.root, on_acquire=reload)
 
     def save(self):
         self.data["cordex_version"] = __version__
@@ -156,10 +166,10 @@ class RunDir:
                     if os.path.isfile(p):
                         os.remove(p)
             self.ledger.forget(name)
-        for folder in ("journal",):
-            p = self.path(folder)
-            if os.path.isdir(p) and not os.listdir(p):
-                shutil.rmtree(p, ignore_errors=True)
+        if "render" in names and os.path.isfile(self.path("renders/manifest.json")):
+            os.remove(self.path("renders/manifest.json"))  # the index of the render shards just removed
+        if os.path.isdir(self.path("journal")) and not os.listdir(self.path("journal")):
+            os.rmdir(self.path("journal"))
 
     def status(self, order=None) -> dict:
         """Each stage's progress (status, shards done / total, items, seconds), the objects per

@@ -489,12 +489,16 @@ def transfer_shard(ctx, shard, settings) -> dict:
     """Shard function of the transfer stage: the demo's contacts on one object, as a contacts file.
 
     ``args``: ``demo`` (the demo folder, relative), ``object`` (USD, relative), ``object_id``, ``output``."""
+    import dataclasses
+
     from .config import from_dict
     from .demo import Demo, IngestedDemo
     from .scenes.object_usd import read_object_usd
 
     a = shard.args
     cfg = from_dict(TransferConfig, settings["transfer"], "transfer settings")
+    if a.get("weights"):  # a learned matcher's weights: an input file, hashed like the others
+        cfg = dataclasses.replace(cfg, weights=ctx.path(a["weights"]))
     folder = ctx.path(a["demo"])
     demo, ing = Demo.load(folder), IngestedDemo.load(folder)
     asset = read_object_usd(ctx.path(a["object"]))
@@ -508,19 +512,23 @@ def transfer_shard(ctx, shard, settings) -> dict:
             "missing": res.missing, **res.seconds}
 
 
-def transfer_job(cfg: TransferConfig, demo_of, objects: list[dict], out_of) -> "StageJob":  # noqa: F821
+def transfer_job(cfg: TransferConfig, demo_of, objects: list[dict], out_of, root: str = ".") -> "StageJob":  # noqa: F821
     """One shard per object (``id``, ``object``, ``category``: relative paths); ``demo_of(category)``
-    the demo folder, ``out_of(id)`` the contacts file, both relative to the root."""
+    the demo folder, ``out_of(id)`` the contacts file, both relative to the root. A learned
+    matcher's weights file is an input of every shard (its path relative to ``root``), not a setting."""
     from .config import to_dict
     from .jobs import Shard, StageJob
 
+    weights = os.path.relpath(os.path.abspath(cfg.weights), os.path.abspath(root)) if cfg.weights else None
     shards = []
     for o in objects:
         demo = demo_of(o.get("category"))
-        args = {"demo": demo, "object": o["object"], "object_id": o["id"], "output": out_of(o["id"])}
-        shards.append(Shard(key=o["id"], args=args, inputs=tuple([o["object"]] + [os.path.join(demo, f) for f in DEMO_FILES]),
-                            outputs=(args["output"],), gpu=1 / 16))  # a few renders, then CPU matching: many share a GPU
-    return StageJob(name="transfer", settings={"transfer": to_dict(cfg)}, shards=tuple(shards), fn=transfer_shard, unit="objects")
+        args = {"demo": demo, "object": o["object"], "object_id": o["id"], "output": out_of(o["id"]), "weights": weights}
+        inputs = [o["object"]] + [os.path.join(demo, f) for f in DEMO_FILES] + ([weights] if weights else [])
+        shards.append(Shard(key=o["id"], args=args, inputs=tuple(inputs), outputs=(args["output"],),
+                            gpu=1 / 16))  # a few renders, then CPU matching: many share a GPU
+    settings = dict(to_dict(cfg), weights=None)
+    return StageJob(name="transfer", settings={"transfer": settings}, shards=tuple(shards), fn=transfer_shard, unit="objects")
 
 
 def transfer_files(demo_folder: str, object_paths: list[str], out: str, cfg: TransferConfig | None = None, device=None,
@@ -555,7 +563,7 @@ def transfer_files(demo_folder: str, object_paths: list[str], out: str, cfg: Tra
             led.forget("transfer")
         rel = lambda p: os.path.relpath(os.path.abspath(p), led.root)  # noqa: E731
         objs = [{"id": i, "object": rel(p)} for i, p in zip(ids, object_paths)]
-        job = transfer_job(cfg, lambda c: rel(demo_folder), objs, lambda i: f"{i}.json")
+        job = transfer_job(cfg, lambda c: rel(demo_folder), objs, lambda i: f"{i}.json", led.root)
         res = run_stage(led, job, executor, device, progress, redo_hint="rerun with --restart, or pick another --out")
     seconds = time.time() - t0
     return {"out": out, "objects": [{"id": s.key, "contacts": os.path.join(out, s.outputs[0]), **res.summaries[s.key]} for s in job.shards],

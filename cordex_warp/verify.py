@@ -755,7 +755,7 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
         if not np.array_equal(merged.arrays["grasp_index"], np.arange(n)):
             raise CordexError(parts, "finished batches do not cover the grasp set; rerun with --restart")
         merged.save(out)
-    shutil.rmtree(parts, ignore_errors=True)
+        shutil.rmtree(parts, ignore_errors=True)  # while the lock is held: nobody starts there in between
     simulated = res.items_run
     sim = sum(res.summaries[k].get("simulate_seconds", 0.0) for k in res.ran_keys)
     ejected = int(np.sum(np.nanmax(merged.arrays["displacement"], axis=1) > 1.0))

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 from ..config import Choice, setting, validate
+from ..errors import CordexError
 from .asset import GENERATOR_VERSION, ObjectAsset, generate_object, object_name, resolve_category
 from .categories import CATEGORIES, parameter_ranges
 from .importer import import_mesh
@@ -36,6 +37,8 @@ class ObjectsConfig:
             self.categories = tuple(c for c in self.categories.split(",") if c.strip())
         self.categories = tuple(dict.fromkeys(resolve_category(c) for c in self.categories))
         validate(self)
+        if not self.categories:
+            raise CordexError("objects.categories", "needs at least one category")
 
 
 def generate_shards(cfg: ObjectsConfig, folder_of=lambda category: category) -> list:
