@@ -284,7 +284,8 @@ def removed_if_nothing_done(ledger: "Ledger"):
         raise
 
 
-def read_manifest(path: str, fmt: str, version: int, what: str) -> dict:
+def read_manifest(path: str, fmt: str, version: int, what: str, mappings: tuple[str, ...] = ("objects", "hands", "settings")) -> dict:
+    """Read a job manifest, refusing one whose format, version, stage records or named ``mappings`` are off."""
     try:
         with open(path) as f:
             data = json.load(f)
@@ -297,7 +298,7 @@ def read_manifest(path: str, fmt: str, version: int, what: str) -> dict:
     stages = data.get("stages", {})
     if not isinstance(stages, dict) or not all(isinstance(r, dict) for r in stages.values()):
         raise CordexError(path, f"the {what} manifest's 'stages' is not a mapping of stage records")
-    for key in ("objects", "hands", "settings"):
+    for key in mappings:
         if key in data and not isinstance(data[key], dict):
             raise CordexError(path, f"the {what} manifest's '{key}' is not a mapping")
     return data

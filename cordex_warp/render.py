@@ -480,7 +480,7 @@ class RenderDataset:
             raise CordexError(path, "no render dataset here (manifest.json missing: render it first)")
         from .jobs import read_manifest
 
-        d = read_manifest(man, DATASET_FORMAT, DATASET_VERSION, "render dataset")
+        d = read_manifest(man, DATASET_FORMAT, DATASET_VERSION, "render dataset", mappings=("settings",))
         if int(d.get("version", 0)) < 2:
             raise CordexError(man, "a version 1 render dataset (shards by list order): render it again")
         self.folder, self.meta = folder, d
