@@ -2,6 +2,13 @@
 
     python benchmarks/eval_grasps.py --grasps 24                       # both hands, all categories (CPU: ~15 min)
     python benchmarks/eval_grasps.py --hands inspire --categories drill,hammer --reference-substeps 8
+    python benchmarks/eval_grasps.py --objects ycb_drill.usda --compare-default   # an imported object (a real scan)
+
+A real scan, as a user brings it (the YCB power drill, regions from its README):
+
+    cordex objects import ../shared/meshes/ycb_power_drill/power_drill.obj --category drill --units m \
+        --functional trigger=box:0.000,0.008,0.092,0.026,0.036,0.118 \
+        --avoid chuck=sphere:0.085,0.068,0.158,0.035 --out ycb_drill.usda
 
 Per hand and category: contacts from the labelled regions, ``--grasps`` adapted grasps (the
 default AdaptConfig, ``--iterations``, ``--oversample``); "ok" = every designated finger within
@@ -50,7 +57,8 @@ def contacts_for(a, args, folder: str):
     return transfer_to_object(Demo.load(demo), IngestedDemo.load(demo), a, cfg, args.device).contacts
 
 
-def evaluate(hand_name: str, category: str, args, folder: str) -> dict:
+def evaluate(hand_name: str, category: str, args, folder: str, obj_path: str | None = None) -> dict:
+    """One row: ``category``'s default generated object, or the object file ``obj_path`` (an import)."""
     from cordex_warp.adapt import AdaptConfig, Adapter, grasp_checks
     from cordex_warp.hands import export_hand, load_hand
     from cordex_warp.objects import generate_object
@@ -62,10 +70,15 @@ def evaluate(hand_name: str, category: str, args, folder: str) -> dict:
     hand_usd = os.path.join(folder, f"{hand_name}.usda")
     if not os.path.exists(hand_usd):
         export_hand(h, "usd", hand_usd)
-    a = generate_object(category, 0, 0)
-    obj_usd = os.path.join(folder, f"{a.name}.usda")
-    if not os.path.exists(obj_usd):
-        write_object_usd(a, obj_usd)
+    if obj_path:
+        from cordex_warp.scenes.object_usd import read_object_usd
+
+        a, obj_usd = read_object_usd(obj_path), obj_path
+    else:
+        a = generate_object(category, 0, 0)
+        obj_usd = os.path.join(folder, f"{a.name}.usda")
+        if not os.path.exists(obj_usd):
+            write_object_usd(a, obj_usd)
     n = args.grasps
     r = Adapter(h, [a], [contacts_for(a, args, folder)], args.device,
                 AdaptConfig(iterations=args.iterations, seed=args.seed, allow_missing=True, **_oversample(args))).run(n)
@@ -79,7 +92,7 @@ def evaluate(hand_name: str, category: str, args, folder: str) -> dict:
     res = v.run(np.concatenate([rp, rp, away]), np.concatenate([r["root_quat"]] * 3), np.concatenate([r["q"], q_open, r["q"]]))
     g, o, w = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
     pen = res["penetration"]
-    row = {"hand": hand_name, "category": category, "grasps": n, "ok": float(ok.mean()),
+    row = {"hand": hand_name, "category": category, "object": a.name, "grasps": n, "ok": float(ok.mean()),
            "contact_mm": float(np.nanmedian(cd) * 1000), "penetration_mm": float(np.median(r["penetration"]) * 1000),
            "stable": int(res["stable"][g].sum()), "functional": int(res["functional"][g].sum()),
            "avoid": int(res["avoid_contact"][g].sum()), "success": int(res["success"][g].sum()),
@@ -117,23 +130,34 @@ def main():
     ap.add_argument("--reference-substeps", type=int, default=0, help="also run MuJoCo C with this many substeps (0: off)")
     ap.add_argument("--contacts", choices=["regions", "transfer", "transfer1"], default="regions",
                     help="contacts from the labelled regions, or transferred from the built-in demo (K=3, or K=1)")
+    ap.add_argument("--objects", default=None, help="comma-separated object files (imports, e.g. a real scan) instead of the "
+                    "categories' default objects")
+    ap.add_argument("--compare-default", action="store_true", help="with --objects: also each object's category's default object")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     args.device = init_warp(args.device)
+    jobs = [(cat, None) for cat in args.categories.split(",")]
+    if args.objects:
+        from cordex_warp.scenes.object_usd import read_object_usd
+
+        jobs = []
+        for p in args.objects.split(","):
+            cat = read_object_usd(p).category
+            jobs += [(cat, p)] + ([(cat, None)] if args.compare_default and (cat, None) not in jobs else [])
     rows = []
     with tempfile.TemporaryDirectory() as folder:
         for hn in args.hands.split(","):
-            for cat in args.categories.split(","):
-                rows.append(evaluate(hn, cat, args, folder))
+            for cat, path in jobs:
+                rows.append(evaluate(hn, cat, args, folder, path))
                 print(json.dumps(rows[-1]), flush=True)
     cols = ["ok", "stable", "success", "opened_success", "away_success", "success_pen2", "opened_success_pen2"]
     cols += ["reference_stable", "both_stable", "agree"] if args.reference_substeps else []
     print(f"\ncommit {git_commit()}, {args.grasps} grasps per category, {args.iterations} iterations, "
           f"oversample {args.oversample or 'default'}, contacts {args.contacts}")
-    print(f"{'hand':8s} {'category':13s} " + " ".join(f"{c:>14s}" for c in cols))
+    print(f"{'hand':8s} {'object':22s} " + " ".join(f"{c:>14s}" for c in cols))
     for r in rows:
-        print(f"{r['hand']:8s} {r['category']:13s} " + " ".join(f"{r[c]:14.2f}" if isinstance(r[c], float) else f"{r[c]:14d}" for c in cols))
+        print(f"{r['hand']:8s} {r['object'][:22]:22s} " + " ".join(f"{r[c]:14.2f}" if isinstance(r[c], float) else f"{r[c]:14d}" for c in cols))
     for hn in args.hands.split(","):
         sel = [r for r in rows if r["hand"] == hn]
         print(f"{hn}: success {sum(r['success'] for r in sel)} / {sum(r['grasps'] for r in sel)}, opened controls judged "

@@ -395,32 +395,56 @@ def objects_generate(category, out, restart, executor, address, workers, as_json
 @click.option("--functional", multiple=True, required=True, help="Region spec, e.g. trigger=box:x0,y0,z0,x1,y1,z1 (repeatable).")
 @click.option("--avoid", multiple=True, help="Avoidance region spec (repeatable).")
 @click.option("--out", required=True, help="Output .usda file.")
-@click.option("--units", default="m", show_default=True, help="Units of the file: m, cm, mm, in, or auto.")
+@click.option("--units", default="m", show_default=True,
+              help="Units of the file: m, cm, mm, in, or auto (the unit under which the object, after --scale, has a "
+                   "plausible size for its category; the summary says which and why).")
+@click.option("--scale", type=float, default=1.0, show_default=True, metavar="FACTOR",
+              help="Multiply the mesh by FACTOR after converting --units to metres: size in m = size in the file x "
+                   "metres per unit x FACTOR. Region specs are not scaled (they are in the file's coordinates).")
+@click.option("--size-check/--no-size-check", default=True, show_default=True,
+              help="Refuse an object whose largest extent (after --units and --scale) is outside 0.5x-2x of its "
+                   "category's size range (`cordex objects categories --json`: size_range_m).")
 @click.option("--name", default=None, help="Object name (default: the file name).")
 @click.option("--fingers", default=None, help="Designated fingers, comma-separated (default: the category's).")
 @click.option("--collision", type=click.Choice(["coacd", "hull"]), default="coacd", show_default=True,
               help="Collision geometry: convex decomposition (CoACD) or a single convex hull.")
 @json_option
-def objects_import(mesh, category, functional, avoid, out, units, name, fingers, collision, as_json):
+def objects_import(mesh, category, functional, avoid, out, units, scale, size_check, name, fingers, collision, as_json):
     """Import a user mesh (OBJ/STL/PLY/GLB/OFF) as a labelled, watertight object asset.
 
     \b
-    Region specs (coordinates in the file's own units and frame):
+    Region specs (coordinates in the file's own units and frame, before --units and --scale):
       [NAME=]box:xmin,ymin,zmin,xmax,ymax,zmax   [NAME=]sphere:x,y,z,r
       [NAME=]plane:nx,ny,nz,d                    [NAME=]faces:0,5,7-12 | faces:FILE
       [NAME=]group:SUBMESH
+
+    \b
+    Order: the file's coordinates x metres per --units unit, then x --scale FACTOR.
+    A mesh of several closed pieces that overlap (e.g. a V-HACD collision file) is replaced by
+    their watertight union, so mass and inertia count overlaps once; pieces that do not touch
+    are kept, with a warning.
     """
     from .objects import import_mesh
     from .scenes.object_usd import write_object_usd
 
     check_output(out, "file", (".usda", ".usd", ".usdc"))
     asset = import_mesh(mesh, category, list(functional), list(avoid), units=units, name=name,
-                        fingers=fingers.split(",") if fingers else None, collision=collision)
+                        fingers=fingers.split(",") if fingers else None, collision=collision, scale=scale,
+                        size_check=size_check)
     write_object_usd(asset, out)
+    md = asset.metadata
     s = asset.summary()
-    s.update(out=out, repairs=asset.metadata["repairs"])
+    s.update(out=out, units=md["units"], units_reason=md["units_reason"], scale=md["user_scale"],
+             metres_per_file_unit=md["scale"], size_check=md["size_check"], components=md["components"],
+             repairs=md["repairs"], warnings=md["warnings"])
+    ext = " x ".join(f"{x:.4g}" for x in s["extent_m"])
     _emit(as_json, s, f"wrote {out}: {s['faces']} faces, regions {', '.join(s['regions'])}, "
-                      f"{s['collision_pieces']} collision pieces" + (f"; repaired: {'; '.join(s['repairs'])}" if s["repairs"] else ""))
+                      f"{s['collision_pieces']} collision pieces" + (f"; repaired: {'; '.join(s['repairs'])}" if s["repairs"] else "")
+                      + f"\n  units: \"{s['units']}\" ({s['units_reason']}), scale {s['scale']:g}: extent {ext} m, "
+                        f"mass {s['mass_kg']:g} kg")
+    if not as_json:
+        for w in s["warnings"]:
+            _warn(w)
 
 
 @objects_grp.command("show")
@@ -642,7 +666,7 @@ def _verify_options(fn):
 def verify_cmd(grasps, out, sets, device, hand, record, clamp, restart, executor, address, workers, as_json, **opts):
     """Verify a grasp set in a batched Newton simulation: six pushes, functional and avoidance checks."""
     from .jobs import make_executor
-    from .verify import VerifyConfig, verify_grasp_set
+    from .verify import VerifyConfig, describe_ejections, verify_grasp_set
 
     try:
         rec = [int(x) for x in record.split(",") if x.strip()] if record else None
@@ -656,7 +680,7 @@ def verify_cmd(grasps, out, sets, device, hand, record, clamp, restart, executor
     lines = [f"verified {s['grasps']} grasps into {out}: {s['success']} succeed (stable {s['stable']}, functional "
              f"{s['functional']}, avoidance contact {s['avoid_contact']}); {s['grasps_per_s']} grasps/s on {s['device']}"]
     if s["ejected"]:
-        lines.append(f"  {s['ejected']} grasps ejected the object (moved > 1 m: a contact blow-up, not a slip)")
+        lines.append(f"  {describe_ejections(s['ejected'], s['ejection_bound_m'])}")
     if s["resumed"]:
         lines.append(f"  {s['resumed']} grasps taken from an earlier, interrupted run")
     lines += [f"  recording: {r}" for r in s["recordings"]]

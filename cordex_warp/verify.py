@@ -21,18 +21,27 @@ designated finger (its distal and middle links) is within ``functional_epsilon``
 functional region after closing. Avoidance contact if any hand primitive comes within
 ``avoid_margin`` (1 mm) of an avoidance region after closing or after any push. Success =
 stable and functional and no avoidance contact and an initial penetration within
-``max_penetration`` (3 mm; ``None`` reports it without judging, as D(R,O)). Initial penetration,
+``max_penetration`` (3 mm; ``None`` reports it without judging, as D(R,O)). Ejected if the object
+ends a push farther from its closed pose than the pushes alone could carry a free object
+(:func:`push_reach`) times ``EJECTION_SAFETY`` (2), and at least ``max_displacement``
+(:func:`ejection_bound`; 0.5 m after the first push at the defaults): something other than the push
+threw it, a contact blow-up, not a slip (a non-finite displacement, a diverged simulation, counts
+too). Ejected grasps are failures (they are unstable; ``failure`` adds "ejected:" and the
+directions), and summaries count and flag them separately, naming the bound. Initial penetration,
 at the grasp pose as given, both ways: the deepest object surface sample inside a hand primitive
 and the deepest point of a hand primitive inside the object (its core points against the object
 mesh, winding-number sign).
 
 Results file (``.npz``, readable with NumPy alone): ``meta`` (JSON: format "cordex-verify",
-version, protocol, directions, hand, fingers, grasp file and its SHA-256, objects), and per grasp
-``grasp_index``, ``success``, ``stable``, ``functional``, ``avoid_contact`` (bool),
+version, protocol, directions, hand, fingers, grasp file and its SHA-256, objects, ``ejection_bound``
+(m per direction)), and per grasp ``grasp_index``, ``success``, ``stable``, ``functional``,
+``avoid_contact``, ``ejected`` (bool),
 ``displacement`` (N, 6) m and ``rotation`` (N, 6) degrees per direction (``meta.directions``
 order), ``penetration`` (N,) m, ``finger_distance`` (N, F) m of each hand finger to the
 functional region after closing (NaN without one), ``avoid_distance`` (N,) m (closest approach
 of the hand to an avoidance region, NaN without one), ``failure`` (N,) str ("" on success).
+Version 1 files have no ``ejected``: it is derived on loading from their ``displacement`` and
+recorded protocol (their ``failure`` stays as written, without "ejected").
 
 Recordings (``.npz``): ``time`` (T,), ``link_pose`` (T, L, 7) and ``object_pose`` (T, 7), pos +
 wxyz in the object's initial frame (the grasp set's frame), ``hand`` and ``object`` (path
@@ -56,11 +65,14 @@ from .errors import CordexError
 from .geometry import object_mesh, surface_samples
 from .npz_io import atomic_savez, load_npz_with_meta
 
-FORMAT, VERSION = "cordex-verify", 1
+# 2: per-grasp ``ejected`` (version 1 files get it derived from their displacements on loading)
+FORMAT, VERSION = "cordex-verify", 2
 DIRECTIONS = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
 SET_FUNCTIONAL, SET_AVOID, SET_SURFACE = 0, 1, 2
 RESULT_ARRAYS = ("grasp_index", "success", "stable", "functional", "avoid_contact", "displacement", "rotation",
-                 "penetration", "finger_distance", "avoid_distance", "failure")
+                 "penetration", "finger_distance", "avoid_distance", "failure", "ejected")
+# an object this many times farther than the pushes alone could carry it was thrown by something else
+EJECTION_SAFETY = 2.0
 
 
 class VerifyMode(Choice):
@@ -144,6 +156,59 @@ class VerifyConfig:
 
     def to_dict(self) -> dict:
         return to_dict(self)
+
+
+def _protocol(cfg) -> dict:
+    """The protocol fields of a ``VerifyConfig`` or of its JSON form (a results file's ``meta["protocol"]``);
+    fields a dict lacks take the defaults."""
+    d = cfg.to_dict() if isinstance(cfg, VerifyConfig) else dict(cfg or {})
+    base = {f.name: f.default for f in dataclasses.fields(VerifyConfig) if f.default is not dataclasses.MISSING}
+    out = {k: d.get(k, base[k]) for k in ("mode", "directions", "dt", "push_steps", "force_scale", "max_displacement")}
+    out["mode"] = str(getattr(out["mode"], "value", out["mode"]))
+    return out
+
+
+def push_reach(cfg) -> np.ndarray:
+    """Metres, per direction (``directions`` order): the farthest the protocol's pushes alone can
+    move a free object from rest, measured as ``displacement`` is (from its pose after closing).
+
+    A push accelerates the object by at most a = ``force_scale`` (N/kg = m/s^2) for
+    T = ``push_steps`` x ``dt`` s; the closing applies no external force and gravity is off.
+    ``parallel``: every direction starts from the closed grasp, a T^2 / 2 each. ``sequence``: the
+    pushes follow each other and the velocity one leaves carries into the next; whatever their
+    directions, after k pushes (duration kT) the object is at most a (k T)^2 / 2 away (|x(t)| <=
+    a t^2 / 2 under any acceleration of magnitude <= a from rest; the same as summing, push by push,
+    the reach v T + a T^2 / 2 from the speed v <= (k - 1) a T the earlier pushes left). Defaults
+    (a 0.5 m/s^2, T 1 s): 0.25 m per push in parallel; 0.25, 1, 2.25, 4, 6.25, 9 m in sequence.
+    The solver's time steps overshoot this by a factor 1 + 1 / (steps x substeps) (semi-implicit
+    Euler), and an object may leave the closing with some speed: ``EJECTION_SAFETY`` covers both.
+    ``cfg`` is a ``VerifyConfig`` or its JSON form."""
+    p = _protocol(cfg)
+    t = p["push_steps"] * p["dt"]
+    k = np.arange(1, len(p["directions"]) + 1, dtype=np.float64)
+    if p["mode"] == VerifyMode.PARALLEL.value:
+        k = np.ones_like(k)
+    return 0.5 * p["force_scale"] * (k * t) ** 2
+
+
+def ejection_bound(cfg) -> np.ndarray:
+    """Metres, per direction: ``EJECTION_SAFETY`` x :func:`push_reach`, and at least ``max_displacement``
+    (so an ejected grasp is always an unstable one). Defaults: 0.5, 2, 4.5, 8, 12.5, 18 m in sequence."""
+    return np.maximum(EJECTION_SAFETY * push_reach(cfg), _protocol(cfg)["max_displacement"])
+
+
+def ejections(displacement, cfg) -> np.ndarray:
+    """(N, D) bool: the directions in which an object ended farther than :func:`ejection_bound`
+    (or at a non-finite displacement: the simulation diverged). A grasp is ejected if any is true."""
+    return ~(np.asarray(displacement, np.float64) <= ejection_bound(cfg))
+
+
+def describe_ejections(count: int, bound) -> str:
+    """The summary line of ``count`` ejected grasps under the bound (m per direction) that flagged them."""
+    b = [float(x) for x in bound]
+    where = f"{b[0]:.2f} m" if max(b) - min(b) < 5e-3 else f"{b[0]:.2f} m after the first push, up to {b[-1]:.2f} m after the last"
+    return (f"{count} grasp{'s' if count != 1 else ''} ejected the object (moved > {where}, farther than the pushes can "
+            f"move a free object: a contact blow-up, not a slip)")
 
 
 # ----------------------------------------------------------------------------------- model
@@ -456,41 +521,7 @@ class Verifier:
         return out
 
     def _judge(self, disp, rot, pen, finger_d, avoid_d) -> dict:
-        cfg, h = self.cfg, self.hand
-        n = len(disp)
-        # per direction: moved too far (NaN counts as too far) or, if judged, turned too far
-        bad_dir = ~(disp < cfg.max_displacement)
-        if cfg.max_rotation_deg is not None:
-            bad_dir |= ~(rot < cfg.max_rotation_deg)
-        stable = ~bad_dir.any(axis=1)
-        fingers = list(h.fingers)
-        designated = [fingers.index(f) for f in self.asset.designated_fingers if f in fingers]
-        if self.has_set[SET_FUNCTIONAL]:
-            finger_d = np.where(finger_d > 1e5, np.nan, finger_d)
-        else:
-            finger_d = np.full_like(finger_d, np.nan)
-        far = ~(finger_d[:, designated] <= cfg.functional_epsilon)  # (n, designated)
-        functional = ~far.any(axis=1) if self.has_set[SET_FUNCTIONAL] else np.ones(n, bool)
-        if self.has_set[SET_AVOID]:
-            avoid = avoid_d <= cfg.avoid_margin
-        else:
-            avoid_d, avoid = np.full(n, np.nan), np.zeros(n, bool)
-        pen_ok = np.ones(n, bool) if cfg.max_penetration is None else pen <= cfg.max_penetration
-        failure = []
-        for i in range(n):
-            why = []
-            if not stable[i]:
-                why.append("unstable:" + ",".join(d for c, d in enumerate(cfg.directions) if bad_dir[i, c]))
-            if not functional[i]:
-                why.append("not_functional:" + ",".join(fingers[f] for j, f in enumerate(designated) if far[i, j]))
-            if avoid[i]:
-                why.append("avoid_contact")
-            if not pen_ok[i]:
-                why.append("penetration")
-            failure.append(";".join(why))
-        return {"success": stable & functional & ~avoid & pen_ok, "stable": stable, "functional": functional, "avoid_contact": avoid,
-                "displacement": disp, "rotation": rot, "penetration": pen.astype(np.float64), "finger_distance": finger_d,
-                "avoid_distance": avoid_d.astype(np.float64), "failure": np.array(failure, dtype="<U96")}
+        return judge(self.cfg, self.hand.fingers, self.asset.designated_fingers, self.has_set, disp, rot, pen, finger_d, avoid_d)
 
     def _recording(self, frames: np.ndarray, rp, rq) -> dict:
         """Frames (T, bodies, 7 xyzw) of one world, in the grasp's object frame (pos + wxyz)."""
@@ -505,6 +536,51 @@ class Verifier:
         quat_o = quat_mul(rqb.reshape(-1, 4), quat.reshape(-1, 4)).reshape(quat.shape)
         pose = np.concatenate([pos_o, quat_o], -1)
         return {"time": np.arange(T) * self.cfg.dt, "link_pose": pose[:, t.link_body], "object_pose": pose[:, t.object_body]}
+
+
+def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pen, finger_d, avoid_d) -> dict:
+    """Per-grasp results (the module docstring's arrays, less ``grasp_index``) from what a batch measured:
+    ``disp``, ``rot`` (n, D) per direction, ``pen`` (n,), ``finger_d`` (n, F) per hand finger (``fingers``),
+    ``avoid_d`` (n,); ``has_set``: whether the object has a functional region, an avoidance region (and a surface)."""
+    n = len(disp)
+    # per direction: moved too far (NaN counts as too far) or, if judged, turned too far
+    bad_dir = ~(disp < cfg.max_displacement)
+    if cfg.max_rotation_deg is not None:
+        bad_dir |= ~(rot < cfg.max_rotation_deg)
+    stable = ~bad_dir.any(axis=1)
+    thrown = ejections(disp, cfg)  # (n, D); implies bad_dir
+    ejected = thrown.any(axis=1)
+    fingers = list(fingers)
+    designated = [fingers.index(f) for f in designated_fingers if f in fingers]
+    if has_set[SET_FUNCTIONAL]:
+        finger_d = np.where(finger_d > 1e5, np.nan, finger_d)
+    else:
+        finger_d = np.full_like(finger_d, np.nan)
+    far = ~(finger_d[:, designated] <= cfg.functional_epsilon)  # (n, designated)
+    functional = ~far.any(axis=1) if has_set[SET_FUNCTIONAL] else np.ones(n, bool)
+    if has_set[SET_AVOID]:
+        avoid = avoid_d <= cfg.avoid_margin
+    else:
+        avoid_d, avoid = np.full(n, np.nan), np.zeros(n, bool)
+    pen_ok = np.ones(n, bool) if cfg.max_penetration is None else pen <= cfg.max_penetration
+    failure = []
+    for i in range(n):
+        why = []
+        if not stable[i]:
+            why.append("unstable:" + ",".join(d for c, d in enumerate(cfg.directions) if bad_dir[i, c]))
+        if ejected[i]:
+            why.append("ejected:" + ",".join(d for c, d in enumerate(cfg.directions) if thrown[i, c]))
+        if not functional[i]:
+            why.append("not_functional:" + ",".join(fingers[f] for j, f in enumerate(designated) if far[i, j]))
+        if avoid[i]:
+            why.append("avoid_contact")
+        if not pen_ok[i]:
+            why.append("penetration")
+        failure.append(";".join(why))
+    return {"success": stable & ~ejected & functional & ~avoid & pen_ok, "stable": stable, "functional": functional, "avoid_contact": avoid,
+            "displacement": disp, "rotation": rot, "penetration": pen.astype(np.float64), "finger_distance": finger_d,
+            "avoid_distance": avoid_d.astype(np.float64), "failure": np.array(failure, dtype=f"<U{max([96, *map(len, failure)])}"),
+            "ejected": ejected}
 
 
 # ----------------------------------------------------------------------------------- job
@@ -533,7 +609,20 @@ class VerifyResults:
 
     @staticmethod
     def load(path: str) -> "VerifyResults":
-        meta, arrays = load_npz_with_meta(path, RESULT_ARRAYS, FORMAT, VERSION, "verification results")
+        v1 = RESULT_ARRAYS[:-1]  # version 1 had no "ejected"
+        meta, arrays = load_npz_with_meta(path, v1, FORMAT, VERSION, "verification results")
+        try:
+            if int(meta.get("version", 0)) >= 2:
+                with np.load(path, allow_pickle=False) as z:
+                    if "ejected" not in z.files:
+                        raise CordexError(path, "verification results lack the array ejected")
+                    arrays["ejected"] = z["ejected"]
+            else:  # derived from the displacements under the file's own protocol
+                arrays["ejected"] = ejections(arrays["displacement"], meta.get("protocol")).any(axis=-1)
+        except CordexError:
+            raise
+        except (OSError, ValueError, TypeError, AttributeError) as e:
+            raise CordexError(path, f"not readable verification results ({str(e).splitlines()[0][:160] if str(e) else type(e).__name__})") from None
         n = len(arrays["success"])
         for k in RESULT_ARRAYS:
             if len(arrays[k]) != n:
@@ -549,7 +638,7 @@ class VerifyResults:
     def counts(self) -> dict:
         a = self.arrays
         return {"grasps": len(self), "stable": int(a["stable"].sum()), "functional": int(a["functional"].sum()),
-                "avoid_contact": int(a["avoid_contact"].sum()), "success": int(a["success"].sum())}
+                "avoid_contact": int(a["avoid_contact"].sum()), "success": int(a["success"].sum()), "ejected": int(a["ejected"].sum())}
 
 
 def _resolve_hand(meta: dict, hand_arg: str | None, grasps_path: str):
@@ -589,7 +678,8 @@ def results_meta(cfg: VerifyConfig, hand, gs, grasps_path: str, out: str, sha: s
             "hand": hand.name, "fingers": list(hand.fingers),
             "grasps": os.path.relpath(os.path.abspath(grasps_path), os.path.dirname(os.path.abspath(out))), "sha256": sha,
             "objects": [{"id": o["id"], "name": o.get("name"), "sha256": o.get("sha256"),
-                         "designated_fingers": designated.get(o["id"])} for o in gs.meta["objects"]]}
+                         "designated_fingers": designated.get(o["id"])} for o in gs.meta["objects"]],
+            "ejection_bound": [round(float(b), 6) for b in ejection_bound(cfg)]}
 
 
 def check_grasp_objects(gs, grasps_path: str, object_ids=None) -> dict:
@@ -660,8 +750,7 @@ def verify_shard(ctx, shard, settings) -> dict:
                         {a["object_id"]: list(asset.designated_fingers)})
     res = VerifyResults.concat(parts, meta)
     res.save(out)
-    return {**res.counts(), "object": a["object_id"], "simulate_seconds": round(t_sim, 4),
-            "ejected": int(np.sum(np.nanmax(res.arrays["displacement"], axis=1) > 1.0))}
+    return {**res.counts(), "object": a["object_id"], "simulate_seconds": round(t_sim, 4), "ejection_bound_m": meta["ejection_bound"]}
 
 
 def verify_job(cfg: VerifyConfig, shards: list) -> "StageJob":  # noqa: F821
@@ -758,10 +847,10 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
         shutil.rmtree(parts, ignore_errors=True)  # while the lock is held: nobody starts there in between
     simulated = res.items_run
     sim = sum(res.summaries[k].get("simulate_seconds", 0.0) for k in res.ran_keys)
-    ejected = int(np.sum(np.nanmax(merged.arrays["displacement"], axis=1) > 1.0))
     return {**merged.counts(), "out": out, "simulated": simulated, "resumed": n - simulated, "batches": len(shards),
             "device": str(device), "grasps_per_s": round(simulated / sim, 2) if sim > 0 else None,
-            "seconds": round(time.perf_counter() - t0, 3), "simulate_seconds": round(sim, 3), "ejected": ejected,
+            "seconds": round(time.perf_counter() - t0, 3), "simulate_seconds": round(sim, 3),
+            "ejection_bound_m": merged.meta["ejection_bound"],
             "recordings": [os.path.join(rec_dir, f"grasp_{i:05d}.npz") for i in rec]}
 
 
@@ -772,4 +861,5 @@ def load_results(path: str) -> tuple[dict, dict]:
 
 
 __all__ = ["VerifyConfig", "VerifyMode", "Backend", "Direction", "Verifier", "VerifyResults", "verify_grasp_set",
-           "verify_job", "verify_shard", "load_results", "DIRECTIONS"]
+           "verify_job", "verify_shard", "load_results", "DIRECTIONS", "push_reach", "ejection_bound", "ejections",
+           "describe_ejections", "judge", "EJECTION_SAFETY"]

@@ -459,14 +459,9 @@ def _visualizer_at(host, port):
 def _layer_kind(path: str):
     """(layer, cordex:kind of its default prim) read from the file's own layer, without composing
     it (so a scene whose referenced assets are missing is named by us, not by USD's warnings)."""
-    from pxr import Sdf
+    from .scenes.usd_io import open_layer
 
-    try:
-        layer = Sdf.Layer.FindOrOpen(path)
-    except Exception as e:  # pxr.Tf.ErrorException
-        raise CordexError(path, f"not a readable USD file ({str(e).strip().splitlines()[-1][:200]})") from None
-    if layer is None:
-        raise CordexError(path, "not a readable USD file")
+    layer = open_layer(path)
     spec = layer.GetPrimAtPath(f"/{layer.defaultPrim}") if layer.defaultPrim else None
     attr = spec.attributes.get("cordex:kind") if spec else None
     return layer, (attr.default if attr is not None else None)

@@ -82,19 +82,30 @@ def save_stage(stage, path: str):
             os.remove(tmp)
 
 
+def _open_usd(path: str, opener):
+    try:
+        opened = opener(path)
+    except Exception as e:  # pxr.Tf.ErrorException
+        raise CordexError(path, f"not a readable USD file ({str(e).strip().splitlines()[-1][:200]})") from None
+    if opened is None:
+        raise CordexError(path, "not a readable USD file")
+    return opened
+
+
 def open_stage(path: str):
     """Open a USD file, turning USD's exceptions into a CordexError that names the file."""
     _, _, Usd, _, _, _ = _pxr()
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise CordexError(path, "no such file")
-    try:
-        stage = Usd.Stage.Open(path)
-    except Exception as e:  # pxr.Tf.ErrorException
-        raise CordexError(path, f"not a readable USD file ({str(e).strip().splitlines()[-1][:200]})") from None
-    if stage is None:
-        raise CordexError(path, "not a readable USD file")
-    return stage
+    return _open_usd(path, Usd.Stage.Open)
+
+
+def open_layer(path: str):
+    """The file's own layer, not composed (its references are not followed), or a CordexError naming it."""
+    from pxr import Sdf
+
+    return _open_usd(os.fspath(path), Sdf.Layer.FindOrOpen)
 
 
 def default_prim(stage, path: str, kind: str):

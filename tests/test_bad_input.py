@@ -542,6 +542,11 @@ CASES = [
     case("import-out-is-folder", [*IMPORT, FUNC, GOOD_REGION, "--out", "o.usda"], "o.usda", mkdir("o.usda")),
     case("import-out-parent-is-file", [*IMPORT, FUNC, GOOD_REGION, "--out", "f/o.usda"], "f/o.usda", touch("f")),
     case("import-functional-missing", [*IMPORT, "--out", "o.usda"], "--functional"),
+    case("import-scale-zero", [*IMPORT, FUNC, GOOD_REGION, "--scale", "0", "--out", "o.usda"], "--scale"),
+    case("import-scale-negative", [*IMPORT, FUNC, GOOD_REGION, "--scale", "-2", "--out", "o.usda"], "--scale"),
+    case("import-scale-nan", [*IMPORT, FUNC, GOOD_REGION, "--scale", "nan", "--out", "o.usda"], "--scale"),
+    case("import-scale-not-a-number", [*IMPORT, FUNC, GOOD_REGION, "--scale", "big", "--out", "o.usda"], "--scale"),
+    case("import-scale-too-large-for-category", [*IMPORT, FUNC, GOOD_REGION, "--scale", "100", "--out", "o.usda"], "--no-size-check"),
     # --- contacts from-regions ------------------------------------------------------------------------------
     case("contacts-missing-object", ["contacts", "from-regions", "missing.usda", "--out", "c.json"], "missing.usda"),
     case("contacts-truncated-object", ["contacts", "from-regions", "{trunc_usda}", "--out", "c.json"], "{trunc_usda}"),

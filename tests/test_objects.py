@@ -291,3 +291,201 @@ def test_import_groups_and_convex_decomposition(tmp_path):
         import_mesh(p3, "aerosol_can", ["group:lid"], collision="hull")
     c = import_mesh(p3, "aerosol_can", ["group:button"], collision="hull")
     assert len(c.regions["functional"]) == len(button.faces)
+
+
+# ------------------------------------------------------------------------------ import: units, scale, size, pieces
+YCB_DRILL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "meshes", "ycb_power_drill", "power_drill.obj")
+YCB_TRIGGER, YCB_CHUCK = (0.000, 0.008, 0.092, 0.026, 0.036, 0.118), (0.085, 0.068, 0.158, 0.035)  # its README's specs, metres
+
+
+def _cli(*args):
+    from click.testing import CliRunner
+
+    from cordex_warp.cli import main
+
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def _import_json(*args):
+    r = _cli("objects", "import", *args, "--json")
+    assert r.exit_code == 0, r.output
+    return json.loads(r.stdout), r
+
+
+def _ycb_args(mesh, per_unit=1.0):
+    """The README's region specs, for the drill file stored in units of ``per_unit`` metres."""
+    if not os.path.isfile(YCB_DRILL):
+        pytest.skip("the YCB drill (../shared/meshes/ycb_power_drill) is not here")
+    box = ",".join(f"{x / per_unit:.9g}" for x in YCB_TRIGGER)
+    ball = ",".join(f"{x / per_unit:.9g}" for x in YCB_CHUCK)
+    return [mesh, "--category", "drill", "--functional", f"trigger=box:{box}", "--avoid", f"chuck=sphere:{ball}", "--collision", "hull"]
+
+
+@pytest.fixture(scope="module")
+def ycb_metres(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ycb") / "ycb_drill.usda"
+    s, r = _import_json(*_ycb_args(YCB_DRILL), "--units", "m", "--out", out)
+    return s, r, out
+
+
+def test_real_ycb_drill_imports_as_in_its_readme_and_says_units_and_scale(ycb_metres):
+    s, r, out = ycb_metres
+    assert os.path.exists(out) and not r.stderr.strip()
+    raw = trimesh.load(YCB_DRILL, process=False)  # independent: the file's own extent, read by trimesh
+    np.testing.assert_allclose(s["extent_m"], raw.extents, atol=1e-4)
+    assert s["units"] == "m" and s["scale"] == 1 and s["metres_per_file_unit"] == 1
+    assert s["units_reason"] == "given with --units m"
+    assert s["size_check"]["status"] == "ok" and s["size_check"]["size_m"] == pytest.approx(raw.extents.max(), abs=1e-6)
+    assert set(s["regions"]) == {"functional_trigger", "avoid_chuck"} and all(v["faces"] > 50 for v in s["regions"].values())
+    assert s["components"]["pieces"] == 1 and not s["components"]["union"] and s["warnings"] == []
+    assert any("merged" in x for x in s["repairs"])
+    # the text summary names the unit and the scale too
+    text = _cli("objects", "import", *_ycb_args(YCB_DRILL), "--out", out.parent / "t.usda")
+    assert text.exit_code == 0 and 'units: "m" (given with --units m), scale 1: extent 0.163 x 0.1232 x 0.1874 m' in text.stdout
+
+
+def test_ycb_drill_in_inches_units_auto_and_scale(tmp_path, ycb_metres):
+    ref = ycb_metres[0]
+    raw = trimesh.load(YCB_DRILL, process=False)
+    p = tmp_path / "drill_in.obj"
+    trimesh.Trimesh(np.asarray(raw.vertices) / 0.0254, raw.faces, process=False).export(p)
+    for units in ("in", "auto"):
+        s, _ = _import_json(*_ycb_args(p, 0.0254), "--units", units, "--out", tmp_path / f"{units}.usda")
+        assert s["units"] == "in" and s["scale"] == 1
+        assert s["units_reason"].startswith("auto:" if units == "auto" else "given")
+        np.testing.assert_allclose(s["extent_m"], ref["extent_m"], atol=1e-6)
+        assert s["mass_kg"] == pytest.approx(ref["mass_kg"], rel=1e-6)
+        assert {k: v["faces"] for k, v in s["regions"].items()} == {k: v["faces"] for k, v in ref["regions"].items()}
+    assert "only unit" in s["units_reason"] and "cm: 0.0738 m" in s["units_reason"]  # why not cm: 7.4 cm is too small
+    # --scale applies after the unit: metres = inches x 0.0254 x 2; mass grows with the volume (x 8)
+    s2, _ = _import_json(*_ycb_args(p, 0.0254), "--units", "in", "--scale", 2, "--out", tmp_path / "x2.usda")
+    np.testing.assert_allclose(s2["extent_m"], 2 * np.asarray(ref["extent_m"]), atol=2e-4)
+    assert s2["scale"] == 2 and s2["metres_per_file_unit"] == pytest.approx(0.0508)
+    assert s2["size_check"]["size_m"] == pytest.approx(2 * raw.extents.max(), rel=1e-6)
+    assert s2["mass_kg"] == pytest.approx(8 * ref["mass_kg"], rel=1e-4)
+
+
+def test_too_small_or_large_an_object_is_refused_with_the_range(tmp_path):
+    args = _ycb_args(YCB_DRILL)
+    r = _cli("objects", "import", *args, "--units", "mm", "--out", tmp_path / "o.usda")
+    assert r.exit_code == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ")
+    for needle in ("0.0001874 m long", "read as mm", "0.075-0.9 m", "0.15-0.45 m", "--units m", "--scale", "--no-size-check"):
+        assert needle in lines[0], needle
+    assert not os.listdir(tmp_path)
+    # lenient by 0.5x-2x of the category's size range (drill 0.15-0.45 m), measured after --scale
+    size = trimesh.load(YCB_DRILL, process=False).extents.max()
+    assert _cli("objects", "import", *args, "--scale", 0.95 / size, "--out", tmp_path / "big.usda").exit_code == 2  # 0.95 m
+    assert _cli("objects", "import", *args, "--scale", 0.85 / size, "--out", tmp_path / "ok.usda").exit_code == 0  # 0.85 m
+    assert os.listdir(tmp_path) == ["ok.usda"]
+    # accepted anyway on request, and said so
+    s, r = _import_json(*args, "--units", "mm", "--no-size-check", "--out", tmp_path / "tiny.usda")
+    assert s["size_check"]["status"] == "skipped" and s["size_check"]["size_m"] == pytest.approx(size / 1000, abs=1e-9)
+    assert any("size check skipped" in w for w in s["warnings"])
+    r = _cli("objects", "import", *args, "--units", "mm", "--no-size-check", "--out", tmp_path / "tiny2.usda")
+    assert r.exit_code == 0 and r.stderr.startswith("warning: size check skipped")
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "nan", "inf", "abc", ""])
+def test_bad_scale_values_exit_2_with_one_error_line(tmp_path, value):
+    p = tmp_path / "box.obj"
+    trimesh.creation.box((0.2, 0.05, 0.05)).export(p)
+    out = tmp_path / "o.usda"
+    r = _cli("objects", "import", p, "--category", "drill", "--functional", "plane:0,0,1,0", "--collision", "hull",
+             "--scale", value, "--out", out)
+    assert r.exit_code == 2, r.output
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "--scale" in lines[0], lines
+    assert "Traceback" not in r.output and not out.exists()
+    with pytest.raises(CordexError, match="--scale"):
+        import_mesh(str(p), "drill", ["plane:0,0,1,0"], scale=value, collision="hull")
+
+
+def _box_moments(size, center, density):
+    """Mass, first moment and second moment matrix (about the origin) of a solid box: the oracle."""
+    size, center = np.asarray(size, float), np.asarray(center, float)
+    m = density * size.prod()
+    return m, m * center, m * (np.diag(size ** 2) / 12 + np.outer(center, center))
+
+
+def test_overlapping_pieces_are_replaced_by_their_union(tmp_path):
+    """Two crossing boxes in one file (a V-HACD-like mesh): volume, mass and inertia of the union, not of
+    the summed pieces; the regions still select the faces they selected in the file."""
+    sa, ca = (0.2, 0.04, 0.04), (0.0, 0.0, 0.0)
+    sb, cb = (0.04, 0.03, 0.13), (0.05, 0.0, -0.035)  # crosses A: z -0.1 .. 0.03
+    so, co = (0.04, 0.03, 0.04), (0.05, 0.0, 0.0)  # the overlap
+    a = trimesh.creation.box(sa).apply_translation(ca)
+    b = trimesh.creation.box(sb).apply_translation(cb)
+    p = tmp_path / "vhacd.obj"
+    trimesh.util.concatenate([a, b]).export(p)
+    rho = CATEGORIES["drill"].density
+    obj = import_mesh(str(p), "drill", ["end=plane:1,0,0,0.09"], avoid=["foot=plane:0,0,-1,0.09"], collision="hull")
+    # oracle: inclusion-exclusion over the boxes
+    (ma, fa, Sa), (mb, fb, Sb), (mo, fo, So) = (_box_moments(s, c, rho) for s, c in ((sa, ca), (sb, cb), (so, co)))
+    mass, first, second = ma + mb - mo, fa + fb - fo, Sa + Sb - So
+    assert obj.mass == pytest.approx(mass, rel=1e-9) and abs(obj.mass - (ma + mb)) > 0.05 * mass
+    com = first / mass
+    S = second / mass - np.outer(com, com)
+    inertia = mass * (np.trace(S) * np.eye(3) - S)
+    np.testing.assert_allclose(obj.center_of_mass - obj.metadata["origin_offset"], com, atol=1e-9)
+    np.testing.assert_allclose(obj.inertia, inertia, atol=1e-9)
+    m = obj.trimesh()
+    assert m.is_watertight and len(m.split(only_watertight=False)) == 1
+    area = 2 * (0.2 * 0.04 * 2 + 0.04 * 0.04) + 2 * (0.04 * 0.03 + 0.04 * 0.13 + 0.03 * 0.13) - 2 * 0.04 * 0.03 - 2 * (0.04 + 0.03) * 0.04
+    assert m.area == pytest.approx(area, rel=1e-9)
+    c = obj.metadata["components"]
+    assert c["pieces"] == 2 and c["bodies"] == 1 and c["union"] and c["overlapping"]
+    assert c["union_volume_cm3"] == pytest.approx(mass / rho * 1e6) and c["summed_volume_cm3"] == pytest.approx((ma + mb) / rho * 1e6)
+    assert any("union" in x for x in obj.metadata["repairs"]) and obj.metadata["warnings"] == []
+    # the labels survived the union: the end cap of A (x = 0.1, 16 cm^2) and the foot of B (z = -0.1, 12 cm^2)
+    s = obj.summary()
+    assert s["regions"]["functional_end"]["area_cm2"] == pytest.approx(16.0) and s["regions"]["avoid_foot"]["area_cm2"] == pytest.approx(12.0)
+    cen = obj.vertices[obj.faces].mean(1) - obj.metadata["origin_offset"]
+    np.testing.assert_allclose(cen[obj.regions["functional_end"], 0], 0.1, atol=1e-12)
+    np.testing.assert_allclose(cen[obj.regions["avoid_foot"], 2], -0.1, atol=1e-12)
+    # a box inside another one counts once; an inward-facing inner shell is a cavity and stays one
+    outer, inner = trimesh.creation.box((0.2, 0.06, 0.06)), trimesh.creation.box((0.1, 0.03, 0.03))
+    trimesh.util.concatenate([outer, inner]).export(tmp_path / "inside.obj")
+    obj = import_mesh(str(tmp_path / "inside.obj"), "drill", ["plane:1,0,0,0.09"], collision="hull")
+    assert obj.mass == pytest.approx(rho * 0.2 * 0.06 * 0.06, rel=1e-9) and obj.metadata["components"]["union"]
+    with pytest.raises(CordexError, match="inside another piece"):  # a region on the hidden inner box
+        import_mesh(str(tmp_path / "inside.obj"), "drill", ["box:-0.06,-0.02,-0.02,0.06,0.02,0.02"], collision="hull")
+    inner.invert()
+    trimesh.util.concatenate([outer, inner]).export(tmp_path / "hollow.obj")
+    obj = import_mesh(str(tmp_path / "hollow.obj"), "drill", ["plane:1,0,0,0.09"], collision="hull")
+    assert obj.mass == pytest.approx(rho * (0.2 * 0.06 * 0.06 - 0.1 * 0.03 * 0.03), rel=1e-9)
+    assert obj.metadata["components"]["cavities"] == 1 and obj.metadata["warnings"] == []
+
+
+def test_separate_pieces_are_kept_with_a_warning(tmp_path):
+    a = trimesh.creation.box((0.2, 0.04, 0.04))
+    b = trimesh.creation.box((0.04, 0.04, 0.1)).apply_translation((0, 0.1, 0))  # 6 cm away from a
+    p = tmp_path / "two.obj"
+    trimesh.util.concatenate([a, b]).export(p)
+    args = ["objects", "import", p, "--category", "drill", "--functional", "plane:1,0,0,0.09", "--collision", "hull"]
+    r = _cli(*args, "--out", tmp_path / "t.usda")
+    assert r.exit_code == 0, r.output
+    assert r.stderr.startswith("warning: the mesh is 2 separate pieces that do not touch")
+    s, _ = _import_json(*args[2:], "--out", tmp_path / "j.usda")
+    assert len(s["warnings"]) == 1 and "2 separate pieces" in s["warnings"][0]
+    assert s["components"] == {"pieces": 2, "bodies": 2, "cavities": 0, "union": False, "overlapping": False,
+                               "summed_volume_cm3": 480.0, "union_volume_cm3": 480.0}
+    assert s["mass_kg"] == pytest.approx(CATEGORIES["drill"].density * (0.2 * 0.04 * 0.04 + 0.04 * 0.04 * 0.1), abs=1e-4)
+    assert s["faces"] == 24  # the file's own faces, not a re-meshed union
+
+
+@pytest.mark.parametrize("category", list(CATEGORIES))
+def test_generated_objects_reimported_pass_the_size_check(tmp_path, category):
+    a = generate_object(category, 11, 3)
+    p = str(tmp_path / f"{category}.obj")
+    a.trimesh().export(p)
+    region = next(iter(a.functional_regions))
+    idx = a.regions[region]
+    c = a.vertices[a.faces[idx]].reshape(-1, 3)
+    box = ",".join(f"{x:.6f}" for x in (*(c.min(0) - 1e-4), *(c.max(0) + 1e-4)))
+    b = import_mesh(p, category, [f"box:{box}"], units="auto", collision="hull")
+    assert b.metadata["units"] == "m" and b.metadata["scale"] == 1 and b.metadata["size_check"]["status"] == "ok"
+    np.testing.assert_allclose(b.extent, a.extent, atol=1e-6)
+    assert b.mass == pytest.approx(a.mass, rel=1e-6)
+    assert b.metadata["components"]["pieces"] == 1 and b.metadata["warnings"] == []

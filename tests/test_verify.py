@@ -123,6 +123,11 @@ def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands
     assert r["failure"][1].startswith("unstable") and r["failure"][2].startswith("unstable")
     # an untouched free object under 0.5 x mass N for 100 steps of 10 ms moves 0.25 m along the first push
     assert r["displacement"][2, 0] == pytest.approx(0.5 * 0.5 * 1.0 ** 2, rel=0.1)
+    # ... and, carried on by the later pushes, stays within their reach: never ejected, as neither grasp is
+    from cordex_warp.verify import VerifyConfig, ejections
+
+    assert np.all(r["displacement"][2] > 0.2) and not r["ejected"].any()
+    np.testing.assert_array_equal(r["ejected"], ejections(r["displacement"], VerifyConfig()).any(axis=1))
     assert r["penetration"][2] == 0.0 and r["penetration"][0] < 0.01
 
 
@@ -279,6 +284,15 @@ def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path,
     assert ma["protocol"]["close_steps"] == SHORT["close_steps"] and ma["directions"] == ["+x", "+y", "+z", "-x", "-y", "-z"]
     assert ma["protocol"]["max_penetration"] == 0.003  # judged by default, written into the results
     assert list(a["success"]) == [True, False, False] and a["failure"][1].startswith("unstable")
+    # the per-grasp ejection flag is written, consistent with the displacements and the protocol's bound
+    from cordex_warp.verify import ejection_bound, ejections
+
+    cfg = VerifyConfig(**SHORT)
+    assert a["ejected"].dtype == bool and a["ejected"].shape == (3,)
+    np.testing.assert_array_equal(a["ejected"], ejections(a["displacement"], cfg).any(axis=1))
+    np.testing.assert_allclose(ma["ejection_bound"], ejection_bound(cfg))
+    assert s["ejected"] == full["ejected"] == int(a["ejected"].sum())
+    np.testing.assert_allclose(full["ejection_bound_m"], ejection_bound(cfg))
     # the recording plays back in the viewer, with the object
     from cordex_warp.viewer import build_view
 
@@ -325,3 +339,127 @@ def test_verify_bad_inputs_fail_cleanly(hands, bar, tmp_path, device):
         from cordex_warp.verify import VerifyConfig
 
         VerifyConfig(directions=("+w",))
+
+
+def test_push_reach_is_the_free_objects_reach_under_the_protocols_pushes():
+    from cordex_warp.verify import DIRECTIONS, VerifyConfig, ejection_bound, push_reach
+
+    # defaults: a = 0.5 N/kg, T = 100 x 0.01 s = 1 s; a T^2 / 2 = 0.25 m for one push from rest
+    np.testing.assert_allclose(push_reach(VerifyConfig(mode="parallel")), [0.25] * 6)
+    # in sequence the pushes add up: a (k T)^2 / 2 after k of them
+    np.testing.assert_allclose(push_reach(VerifyConfig()), [0.25, 1.0, 2.25, 4.0, 6.25, 9.0])
+    np.testing.assert_allclose(ejection_bound(VerifyConfig()), [0.5, 2.0, 4.5, 8.0, 12.5, 18.0])
+    # 2 N/kg for 50 x 0.01 s, two pushes: 0.5 x 2 x 0.5^2 = 0.25 m, then 0.5 x 2 x 1.0^2 = 1 m
+    cfg = VerifyConfig(force_scale=2.0, push_steps=50, directions=("+x", "-x"))
+    np.testing.assert_allclose(push_reach(cfg), [0.25, 1.0])
+    # never below the stability threshold: a weak push does not make every slip an ejection
+    np.testing.assert_allclose(ejection_bound(VerifyConfig(force_scale=0.0)), [0.02] * 6)
+    # the JSON form (a results file's protocol) gives the same; missing fields take the defaults
+    np.testing.assert_allclose(push_reach(cfg.to_dict()), push_reach(cfg))
+    np.testing.assert_allclose(push_reach({"mode": "parallel"}), [0.25] * 6)
+
+    def free_object(directions, a=0.5, steps=100, dt=0.01):
+        """Distance from the start after each push of a free object from rest (semi-implicit Euler, as the solver)."""
+        x, v, out = np.zeros(3), np.zeros(3), []
+        for d in directions:
+            for _ in range(steps):
+                v = v + a * dt * np.asarray(DIRECTIONS[d], float)
+                x = x + dt * v
+            out.append(np.linalg.norm(x))
+        return np.array(out)
+
+    # (semi-implicit Euler overshoots a t^2 / 2 by one step in the number of steps: 1 % here, 0.5 % with the solver's substeps)
+    reach = push_reach(VerifyConfig())
+    protocol = free_object(VerifyConfig().directions)
+    assert protocol[0] == pytest.approx(0.25, rel=0.02) and np.all(protocol <= reach * 1.02)
+    assert protocol[-1] == pytest.approx(1.5 * 3 ** 0.5, rel=0.02)  # the six pushes leave it (1.5, 1.5, 1.5) m away, at rest
+    np.testing.assert_allclose(free_object(["+x"] * 6), reach, rtol=0.02)  # one direction throughout: the bound is reached
+
+
+def _judged(disp, cfg):
+    from cordex_warp.verify import judge
+
+    n = len(disp)
+    return judge(cfg, ("thumb", "index"), ("thumb", "index"), [False, False, True], np.asarray(disp, float),
+                 np.zeros_like(disp), np.zeros(n), np.zeros((n, 2)), np.full(n, np.inf))
+
+
+def test_ejected_grasps_are_flagged_failed_and_counted():
+    from cordex_warp.verify import VerifyConfig, VerifyResults, describe_ejections, ejection_bound
+
+    cfg = VerifyConfig()
+    bound = ejection_bound(cfg)  # 0.5, 2, 4.5, 8, 12.5, 18 m after push 1..6
+    rng = np.random.default_rng(0)
+    disp = np.stack([
+        rng.uniform(0, 0.01, 6),  # held
+        [0.3, 0.9, 1.6, 2.0, 2.4, 2.6],  # slipped out and carried off by the pushes: unstable, not ejected
+        [0.6, 1.0, 1.5, 2.0, 2.5, 3.0],  # 0.6 m after the first push: thrown
+        [0.01, 0.01, 0.01, 0.01, 0.01, 40.0],  # 40 m after the last: thrown
+        [0.01, np.nan, np.nan, np.nan, np.nan, np.nan],  # the simulation diverged
+        bound * 0.99,  # just within reach everywhere
+    ])
+    r = _judged(disp, cfg)
+    assert list(r["ejected"]) == [False, False, True, True, True, False]
+    assert list(r["stable"]) == [True, False, False, False, False, False] and list(r["success"]) == list(r["stable"])
+    assert r["failure"][0] == "" and r["failure"][1] == "unstable:+x,+y,+z,-x,-y,-z"
+    assert r["failure"][2] == "unstable:+x,+y,+z,-x,-y,-z;ejected:+x"
+    assert r["failure"][3] == "unstable:-z;ejected:-z" and r["failure"][4].endswith(";ejected:+y,+z,-x,-y,-z")
+    assert "ejected" not in r["failure"][5]
+    # parallel: every push starts from the closed grasp, so 0.6 m in any direction is too far
+    p = _judged(disp[1:2], VerifyConfig(mode="parallel"))
+    assert p["ejected"][0] and p["failure"][0].endswith("ejected:+y,+z,-x,-y,-z")
+    # counted and described with the bound
+    res = VerifyResults({}, {"grasp_index": np.arange(len(disp)), **r})
+    assert res.counts()["ejected"] == 3
+    assert describe_ejections(3, bound) == ("3 grasps ejected the object (moved > 0.50 m after the first push, up to 18.00 m after "
+                                            "the last, farther than the pushes can move a free object: a contact blow-up, not a slip)")
+    assert "(moved > 0.50 m, farther" in describe_ejections(1, ejection_bound(VerifyConfig(mode="parallel")))
+
+
+def test_results_files_keep_ejected_and_older_ones_derive_it(tmp_path):
+    from cordex_warp.verify import FORMAT, RESULT_ARRAYS, VerifyConfig, VerifyResults, ejection_bound
+
+    cfg = VerifyConfig(mode="parallel", force_scale=2.0)  # a push reaches 1 m: ejected beyond 2 m
+    disp = np.array([[0.001] * 6, [0.5] * 6, [1.5] * 6, [0.001] * 5 + [2.5]])
+    r = _judged(disp, cfg)
+    assert list(r["ejected"]) == [False, False, False, True]
+    meta = {"format": FORMAT, "version": 2, "protocol": cfg.to_dict(), "directions": list(cfg.directions),
+            "ejection_bound": ejection_bound(cfg).tolist()}
+    arrays = {"grasp_index": np.arange(4), **r}
+    VerifyResults(meta, arrays).save(str(tmp_path / "v2.npz"))
+    back = VerifyResults.load(str(tmp_path / "v2.npz"))
+    np.testing.assert_array_equal(back.arrays["ejected"], r["ejected"])
+    assert back.arrays["failure"][3] == "unstable:-z;ejected:-z"
+    # a version 1 file (no "ejected"): derived from its displacements under its recorded protocol
+    old = {k: v for k, v in arrays.items() if k != "ejected"}
+    np.savez(tmp_path / "v1.npz", meta=np.array(json.dumps(dict(meta, version=1))), **old)
+    v1 = VerifyResults.load(str(tmp_path / "v1.npz"))
+    np.testing.assert_array_equal(v1.arrays["ejected"], r["ejected"])
+    assert set(v1.arrays) == set(RESULT_ARRAYS) and v1.counts()["ejected"] == 1
+    # under the default protocol (sequence, 0.5 N/kg) 2.5 m after the last push is within reach, 1.5 m after the first is not
+    np.savez(tmp_path / "v1_default.npz", meta=np.array(json.dumps(dict(meta, version=1, protocol=VerifyConfig().to_dict()))), **old)
+    assert list(VerifyResults.load(str(tmp_path / "v1_default.npz")).arrays["ejected"]) == [False, False, True, False]
+    # ... whose protocol must fit its displacements
+    five = dict(meta, version=1, protocol=dict(cfg.to_dict(), directions=["+x", "+y", "+z", "-x", "-y"]))
+    np.savez(tmp_path / "v1_five.npz", meta=np.array(json.dumps(five)), **old)
+    with pytest.raises(CordexError, match="v1_five"):
+        VerifyResults.load(str(tmp_path / "v1_five.npz"))
+    # a version 2 file without it is broken
+    np.savez(tmp_path / "v2_missing.npz", meta=np.array(json.dumps(meta)), **old)
+    with pytest.raises(CordexError, match="ejected"):
+        VerifyResults.load(str(tmp_path / "v2_missing.npz"))
+
+
+def test_verify_command_names_the_ejection_bound(tmp_path, monkeypatch):
+    import cordex_warp.verify as verify
+
+    summary = {"grasps": 4, "success": 1, "stable": 1, "functional": 4, "avoid_contact": 0, "grasps_per_s": 9.0,
+               "device": "cpu", "ejected": 2, "ejection_bound_m": [0.5, 2.0, 4.5, 8.0, 12.5, 18.0], "resumed": 0,
+               "recordings": []}
+    monkeypatch.setattr(verify, "verify_grasp_set", lambda *a, **k: summary)  # the command's report only, no simulation
+    (tmp_path / "g.npz").write_bytes(b"")
+    out = _cli("verify", tmp_path / "g.npz", "--out", tmp_path / "r.npz", "--device", "cpu").output
+    assert ("2 grasps ejected the object (moved > 0.50 m after the first push, up to 18.00 m after the last, farther than "
+            "the pushes can move a free object: a contact blow-up, not a slip)") in out
+    s = json.loads(_cli("verify", tmp_path / "g.npz", "--out", tmp_path / "r.npz", "--device", "cpu", "--json").stdout)
+    assert s["ejected"] == 2 and s["ejection_bound_m"][0] == 0.5
