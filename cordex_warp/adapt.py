@@ -78,6 +78,9 @@ class AdaptConfig:
     weights: dict = setting(factory=lambda: dict(DEFAULT_WEIGHTS), cli=False,
                             help="energy term weights: prior, stab, aux, joint, pen, spen")
     alpha: float = setting(DEFAULT_ALPHA, min=0, cli=False, help="m^2: weight of the normal mismatch in the contact prior")
+    designated_weight: float = setting(1.0, min=0, min_exclusive=True, cli=False,
+                                       help="the contact prior of each object's designated fingers counts this many times "
+                                            "that of the other fingers with targets")
     objects_per_shard: int = setting(16, min=1, cli=False, help="objects adapted together in one launch (one shard of the job)")
     allow_missing: bool = setting(False, help="go on when a contacts file marks a designated finger as missing (the "
                                   "transfer found no correspondence for it): it gets no target")
@@ -153,7 +156,12 @@ class Adapter:
         self.objects = ObjectBatch.from_assets(self.assets, self.device, self.cfg.num_samples, self.cfg.seed)
         pos, nrm, cdf, count, cs, ci = _candidate_tables(hand, self.contact_sets, [a.name for a in self.assets], self.cfg.contact_segments)
         self.cand_host = (pos, nrm, cdf, count)
-        self.model = EnergyModel.build(hand, self.hand_arrays, self.objects, pos, nrm, self.weights, self.cfg.alpha)
+        self.cand_weight = np.ones(pos.shape[:2])  # (O, F) prior weight per object and finger
+        for o, a in enumerate(self.assets):
+            for f in a.designated_fingers:
+                if f in hand.fingers:
+                    self.cand_weight[o, hand.fingers.index(f)] = self.cfg.designated_weight
+        self.model = EnergyModel.build(hand, self.hand_arrays, self.objects, pos, nrm, self.weights, self.cfg.alpha, self.cand_weight)
         dev = self.device
         self.obj_cdf = wp.array(cdf.astype(np.float32), dtype=float, device=dev)
         self.obj_count = wp.array(count, dtype=wp.int32, device=dev)

@@ -140,13 +140,14 @@ class TorchEnergy:
     """The grasp energy in torch. Build from the same host data as the Warp EnergyModel."""
 
     def __init__(self, hand, vertices, faces, samples, cand_pos, cand_normal, weights: dict, alpha: float,
-                 device="cpu", dtype=torch.float64):
+                 device="cpu", dtype=torch.float64, cand_weight=None):
         self.hand, self.device, self.dtype = hand, torch.device(device), dtype
         self.fk = TorchFK(hand, self.device, dtype)
         self.meshes = [TorchMesh(v, f, self.device, dtype) for v, f in zip(vertices, faces)]
         t = lambda x: torch.as_tensor(np.asarray(x), dtype=dtype, device=self.device)  # noqa: E731
         self.samples = t(samples)  # (O, S, 3)
         self.cand_pos, self.cand_normal = t(cand_pos), t(cand_normal)
+        self.cand_weight = t(np.ones(np.shape(cand_pos)[:2]) if cand_weight is None else cand_weight)  # (O, F)
         self.weights = t([weights[k] for k in TERMS])
         self.alpha = alpha
         g = hand.geoms
@@ -182,7 +183,8 @@ class TorchEnergy:
         fidx = torch.arange(hand_sel.shape[1], device=self.device)[None].expand_as(k)
         o = self.cand_pos[grasp_object[:, None], fidx, k]
         on = self.cand_normal[grasp_object[:, None], fidx, k]
-        prior = torch.where(has, ((h - o) ** 2).sum(-1) + self.alpha * (1 - (nh * on).sum(-1)), torch.zeros_like(stab[:, None])).sum(1)
+        w = self.cand_weight[grasp_object[:, None], fidx]
+        prior = torch.where(has, w * (((h - o) ** 2).sum(-1) + self.alpha * (1 - (nh * on).sum(-1))), torch.zeros_like(stab[:, None])).sum(1)
         aux_pts = x[:, self.sl["aux"]]
         aux = self._per_object(grasp_object, aux_pts, TorchMesh.distance).mean(1) if aux_pts.shape[1] else torch.zeros_like(stab)
         joint = (torch.relu(q - torch.as_tensor(self.hand.upper, dtype=self.dtype, device=self.device))

@@ -3,7 +3,8 @@
 All terms are per grasp, written into ``terms[n, t]`` (see ``TERMS``) and differentiable with
 ``wp.Tape`` with respect to the root pose and joint angles through :mod:`.fk`:
 
-* ``prior``  sum over fingers with a target of ``|h - o|^2 + alpha (1 - n_h . n_o)``: ``h`` the
+* ``prior``  sum over fingers with a target of ``w_f (|h - o|^2 + alpha (1 - n_h . n_o))``: ``w_f`` the
+  finger's weight on its object (1, or ``designated_weight`` for the object's designated fingers), ``h`` the
   finger's resolved hand contact point, ``n_h`` its *inward* normal (minus the outward normal of
   the finger surface, so a perfect contact has ``n_h = n_o``), ``o``/``n_o`` the resolved object
   candidate and its outward normal;
@@ -93,6 +94,7 @@ def _contact_terms(
     mesh_ids: wp.array(dtype=wp.uint64),
     cand_pos: wp.array3d(dtype=wp.vec3),
     cand_normal: wp.array3d(dtype=wp.vec3),
+    cand_weight: wp.array2d(dtype=float),
     alpha: float,
     # Data in:
     grasp_object: wp.array(dtype=wp.int32),
@@ -112,7 +114,7 @@ def _contact_terms(
     if k >= 0:
         d = h - cand_pos[o, f, k]
         nh = -point_normal[n, hp]
-        wp.atomic_add(terms, n, T_PRIOR, wp.dot(d, d) + alpha * (1.0 - wp.dot(nh, cand_normal[o, f, k])))
+        wp.atomic_add(terms, n, T_PRIOR, cand_weight[o, f] * (wp.dot(d, d) + alpha * (1.0 - wp.dot(nh, cand_normal[o, f, k]))))
 
 
 @wp.kernel
@@ -341,6 +343,7 @@ class EnergyModel:
     pairs: wp.array
     cand_pos: wp.array  # (O, F, K) object candidates per finger
     cand_normal: wp.array
+    cand_weight: wp.array  # (O, F) prior weight of each finger on each object
     weights: wp.array  # (len(TERMS),)
     alpha: float
     aux_start: int
@@ -350,7 +353,7 @@ class EnergyModel:
 
     @staticmethod
     def build(hand_model, hand: HandArrays, objects, cand_pos: np.ndarray, cand_normal: np.ndarray,
-              weights: dict, alpha: float) -> "EnergyModel":
+              weights: dict, alpha: float, cand_weight: np.ndarray | None = None) -> "EnergyModel":
         dev = hand.device
         ga = geom_arrays(hand_model.geoms, dev)
         sl_aux, sl_sph = hand.point_slices["aux"], hand.point_slices["sphere"]
@@ -363,6 +366,8 @@ class EnergyModel:
             pairs=wp.array(pairs.astype(np.int32).reshape(-1, 2), dtype=wp.vec2i, device=dev),
             cand_pos=wp.array(cand_pos.astype(np.float32), dtype=wp.vec3, device=dev),
             cand_normal=wp.array(cand_normal.astype(np.float32), dtype=wp.vec3, device=dev),
+            cand_weight=wp.array((np.ones(cand_pos.shape[:2]) if cand_weight is None else cand_weight).astype(np.float32),
+                                 dtype=float, device=dev),
             weights=wp.array(np.array([weights[t] for t in TERMS], np.float32), dtype=float, device=dev),
             alpha=float(alpha), aux_start=sl_aux.start, num_aux=sl_aux.stop - sl_aux.start,
             sphere_start=sl_sph.start, num_spheres=sl_sph.stop - sl_sph.start,
@@ -438,7 +443,7 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
     wp.launch(_detach_vec3, dim=d.fk.point_pos.shape, inputs=[d.fk.point_pos], outputs=[d.point_pos_detached], device=dev,
               record_tape=False)
     wp.launch(_contact_terms, dim=(n, m.num_fingers),
-              inputs=[o.mesh_ids, m.cand_pos, m.cand_normal, m.alpha, d.grasp_object, d.hand_sel, d.obj_sel,
+              inputs=[o.mesh_ids, m.cand_pos, m.cand_normal, m.cand_weight, m.alpha, d.grasp_object, d.hand_sel, d.obj_sel,
                       d.fk.point_pos, d.fk.point_normal], outputs=[d.terms], device=dev)
     if m.num_aux:
         wp.launch(_aux_terms, dim=(n, m.num_aux), inputs=[o.mesh_ids, m.aux_start, 1.0 / m.num_aux, d.grasp_object, d.fk.point_pos],

@@ -54,13 +54,16 @@ def _warp_terms(ad, obj, rp, rq, q, hs, osel):
 
 def _torch(ad):
     o = ad.objects
-    return TorchEnergy(ad.hand, o.vertices, o.faces, o.samples.numpy(), ad.cand_host[0], ad.cand_host[1], ad.weights, ad.cfg.alpha)
+    return TorchEnergy(ad.hand, o.vertices, o.faces, o.samples.numpy(), ad.cand_host[0], ad.cand_host[1], ad.weights, ad.cfg.alpha,
+                       cand_weight=ad.cand_weight)
 
 
-@pytest.mark.parametrize("name", ["inspire", "shadow"])
-def test_energy_and_gradients_match_torch_reference(hands, drill, name, device):
+@pytest.mark.parametrize("name,designated_weight", [("inspire", 1.0), ("shadow", 1.0), ("inspire", 4.0)])
+def test_energy_and_gradients_match_torch_reference(hands, drill, name, designated_weight, device):
     spray = generate_object("spray_bottle", 0, 1)
-    ad = Adapter(hands[name], [drill, spray], [from_regions(drill), from_regions(spray)], device, AdaptConfig(num_samples=256, seed=3))
+    ad = Adapter(hands[name], [drill, spray], [from_regions(drill), from_regions(spray)], device,
+                 AdaptConfig(num_samples=256, seed=3, designated_weight=designated_weight))
+    assert ad.cand_weight.max() == designated_weight and ad.cand_weight.min() == 1.0
     obj, rp, rq, q, hs, osel = _state(ad, 3)
     terms, total, gq, gp, gr = _warp_terms(ad, obj, rp, rq, q, hs, osel)
     ref = _torch(ad)
