@@ -62,7 +62,7 @@ import warp as wp
 
 from .config import Choice, setting, to_dict, validate
 from .errors import CordexError
-from .geometry import object_mesh, surface_samples
+from .geometry import object_mesh
 from .npz_io import atomic_savez, load_npz_with_meta
 
 # 2: per-grasp ``ejected`` (version 1 files get it derived from their displacements on loading)
@@ -237,6 +237,58 @@ def _finger_links(hand) -> list[set]:
     return out
 
 
+def _farthest_points(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+    """The picks of :func:`cordex_warp.geometry.farthest_point_sampling`, index for index (the same
+    float64 distances, ``sqrt((dx dx + dy dy) + dz dz)`` as ``np.linalg.norm`` sums a row of three),
+    some five times faster: the coordinates as three contiguous arrays, no reduction along a short
+    axis. ``tests/test_verify.py`` holds the two to the same picks."""
+    points = np.asarray(points, np.float64)
+    if n >= len(points):
+        return np.arange(len(points))
+    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
+    a, b = np.empty_like(x), np.empty_like(x)
+
+    def dist(j, out):
+        np.subtract(x, x[j], out=a)
+        np.multiply(a, a, out=a)
+        np.subtract(y, y[j], out=b)
+        np.multiply(b, b, out=b)
+        np.add(a, b, out=a)
+        np.subtract(z, z[j], out=b)
+        np.multiply(b, b, out=b)
+        np.add(a, b, out=a)
+        return np.sqrt(a, out=out)
+
+    idx = np.empty(n, np.int64)
+    idx[0] = start
+    d = dist(start, np.empty_like(x))
+    e = np.empty_like(x)
+    for i in range(1, n):
+        idx[i] = int(np.argmax(d))
+        np.minimum(d, dist(idx[i], e), out=d)
+    return idx
+
+
+def _surface_points(vertices, faces, n: int, seed: int, oversample: int, face_mask) -> np.ndarray:
+    """The points of :func:`cordex_warp.geometry.surface_samples` (the same random draws and picks,
+    bit for bit), with :func:`_farthest_points` for its farthest-point step."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    tri = v[f]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    if face_mask is not None:
+        area = area * np.asarray(face_mask, bool)
+    if area.sum() <= 0:
+        raise CordexError("surface sampling", "no surface area to sample")
+    rng = np.random.default_rng(seed)
+    m = max(n * oversample, n)
+    fi = rng.choice(len(f), size=m, p=area / area.sum())
+    r1, r2 = rng.random(m), rng.random(m)
+    s = np.sqrt(r1)
+    pts = tri[fi, 0] * (1 - s)[:, None] + tri[fi, 1] * (s * (1 - r2))[:, None] + tri[fi, 2] * (s * r2)[:, None]
+    return pts[_farthest_points(pts, n)]
+
+
 def _region_samples(asset, n: int, seed: int):
     """Object-frame surface samples of the functional region, the avoidance region and the whole surface."""
     pos, sets = [], []
@@ -244,64 +296,86 @@ def _region_samples(asset, n: int, seed: int):
                     (SET_SURFACE, None)):
         if mask is not None and not mask.any():
             continue
-        p, _, _ = surface_samples(asset.vertices, asset.faces, n, seed + k, oversample=4, face_mask=mask)
+        p = _surface_points(asset.vertices, asset.faces, n, seed + k, 4, mask)
         pos.append(p)
         sets.append(np.full(len(p), k, np.int32))
     return np.concatenate(pos), np.concatenate(sets)
 
 
-class Verifier:
-    """A batched Newton verification model for one hand, one object and a fixed number of grasps.
+# a padding world (a batch shorter than the model) holds the hand this far from its object: no contact, no cost
+PAD_DISTANCE = 10.0
 
-    Build once, call :meth:`run` for every batch of up to ``num_grasps`` grasps (shorter batches
-    are padded; padding never changes the other worlds' results).
+
+class MixedVerifier:
+    """A batched Newton verification model for one hand and a fixed number of grasps, each world
+    holding its grasp's object.
+
+    ``objects``: ``(object_usd, asset)`` pairs; ``grasp_object[i]``: the object (an index into
+    ``objects``) of grasp ``i`` of every batch. The world of a grasp holds the hand and that object,
+    with its collision pieces, mass and inertia (so the push, ``force_scale`` x its mass, is its
+    own), and the region and surface samples and mesh of that object answer its functional,
+    avoidance and penetration checks. Worlds never interact: a grasp's results are the same whatever
+    the other worlds hold, bit for bit on the CPU (``tests/test_verify.py`` checks this against
+    single-object batches). Consecutive worlds of one object are one replication of a model of the
+    hand and that object, so a batch of one object builds as it always did.
+
+    Build once, call :meth:`run` for every batch of up to ``num_grasps`` grasps; a shorter batch
+    fills the first worlds, and the others hold the hand ``PAD_DISTANCE`` from their object.
     """
 
-    def __init__(self, hand, hand_usd: str, object_usd: str, asset, num_grasps: int, cfg: VerifyConfig | None = None,
-                 device=None):
+    def __init__(self, hand, hand_usd: str, objects, grasp_object, cfg: VerifyConfig | None = None, device=None):
         import newton
 
         self.cfg = cfg = cfg or VerifyConfig()
-        self.hand, self.asset = hand, asset
+        self.hand = hand
         self.device = wp.get_device(device)
-        self.num_grasps = int(num_grasps)
+        self.objects = [(str(p), a) for p, a in objects]
+        self.grasp_object = np.asarray(grasp_object, np.int64).reshape(-1)
+        self.num_grasps = len(self.grasp_object)
         self.num_dirs = len(cfg.directions)
-        self.worlds = self.num_grasps * (self.num_dirs if cfg.mode == "parallel" else 1)
+        self.rep = self.num_dirs if cfg.mode == "parallel" else 1
+        self.worlds = self.num_grasps * self.rep
         if self.num_grasps < 1:
             raise CordexError("verify", "need at least one grasp per batch")
-        if asset.mass <= 0:
-            raise CordexError(object_usd, "object has no mass")
-
-        tb = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
-        newton.solvers.SolverMuJoCo.register_custom_attributes(tb)
-        try:
-            tb.add_usd(hand_usd, floating=False)
-        except Exception as e:
-            raise CordexError(hand_usd, f"Newton could not load the hand ({str(e).splitlines()[0][:200]})") from None
-        nh_bodies, nh_joints = tb.body_count, tb.joint_count
-        try:
-            tb.add_usd(object_usd)
-        except Exception as e:
-            raise CordexError(object_usd, f"Newton could not load the object ({str(e).splitlines()[0][:200]})") from None
-        if tb.body_count != nh_bodies + 1 or tb.joint_type[-1] != newton.JointType.FREE:
-            raise CordexError(object_usd, "expected one free rigid body")
-        self.tables = self._tables(tb, nh_bodies, nh_joints)
-        for j in range(nh_joints):
-            if tb.joint_type[j] in (newton.JointType.REVOLUTE, newton.JointType.PRISMATIC):
-                d = tb.joint_qd_start[j]
-                tb.joint_target_ke[d], tb.joint_target_kd[d], tb.joint_armature[d] = cfg.ke, cfg.kd, cfg.armature
-                if cfg.effort_limit is not None:
-                    tb.joint_effort_limit[d] = cfg.effort_limit
-        for s in range(tb.shape_count):
-            tb.shape_material_mu[s] = cfg.friction
-            tb.shape_material_ke[s], tb.shape_material_kd[s] = cfg.contact_ke, cfg.contact_kd
-            tb.shape_gap[s] = cfg.contact_gap
-        b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
-        b.replicate(tb, self.worlds)
-        self.model = m = b.finalize(device=self.device)
+        if not self.objects:
+            raise CordexError("verify", "need at least one object")
+        if self.grasp_object.min() < 0 or self.grasp_object.max() >= len(self.objects):
+            raise CordexError("verify", f"grasp objects must index the {len(self.objects)} objects")
+        for p, a in self.objects:
+            if a.mass <= 0:
+                raise CordexError(p, "object has no mass")
         cpu = cfg.backend == "mujoco_cpu"
         if cpu and self.worlds != 1:
             raise CordexError("verify", "the mujoco_cpu backend simulates one world: use batches of one grasp")
+        # (world,) the object of each world: a grasp's worlds (one per direction in parallel mode) are consecutive
+        self.world_object = np.repeat(self.grasp_object, self.rep)
+
+        hb = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+        newton.solvers.SolverMuJoCo.register_custom_attributes(hb)
+        try:
+            hb.add_usd(hand_usd, floating=False)
+        except Exception as e:
+            raise CordexError(hand_usd, f"Newton could not load the hand ({str(e).splitlines()[0][:200]})") from None
+        templates, tables = {}, {}
+        for o in dict.fromkeys(self.world_object.tolist()):  # the objects the worlds hold, in order of first use
+            templates[o], tables[o] = self._template(newton, hb, o)
+        first = tables[self.world_object[0]]
+        for o, t in tables.items():
+            if (t.bodies_per_world, t.coords_per_world, t.object_body, t.object_coord) != \
+                    (first.bodies_per_world, first.coords_per_world, first.object_body, first.object_coord) \
+                    or not np.array_equal(t.link_body, first.link_body) or not np.array_equal(t.joint_coord, first.joint_coord):
+                raise CordexError(self.objects[o][0], "this object's model is laid out unlike the others' (expected one free rigid body)")
+        self.tables = first
+        self._template_q = np.stack([tables[o].template_q for o in self.world_object])  # (world, coords)
+        b = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+        w = 0
+        while w < self.worlds:  # one replication per run of consecutive worlds of the same object
+            e = w + 1
+            while e < self.worlds and self.world_object[e] == self.world_object[w]:
+                e += 1
+            b.replicate(templates[self.world_object[w]], e - w)
+            w = e
+        self.model = m = b.finalize(device=self.device)
         self.solver = newton.solvers.SolverMuJoCo(
             m, use_mujoco_contacts=cpu, use_mujoco_cpu=cpu, solver="newton", integrator=cfg.integrator.value, cone=cfg.cone.value,
             iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, impratio=cfg.impratio,
@@ -321,16 +395,55 @@ class Verifier:
         self.scratch = m.state()
         self.control = m.control()
         self.force = wp.zeros(self.worlds, dtype=wp.vec3, device=self.device)
-        self.object_mass = float(m.body_mass.numpy()[self.tables.object_body])
+        # (world,) kg: each world's object mass as the model holds it (the push is force_scale x this)
+        self.world_mass = m.body_mass.numpy().reshape(self.worlds, self.tables.bodies_per_world)[:, self.tables.object_body].astype(np.float64)
         self._geoms = self._geom_tables()
-        p, s = _region_samples(asset, cfg.region_samples, cfg.seed)
-        self.has_set = [bool((s == k).any()) for k in range(3)]
-        self._samples = {"pos": wp.array(p.astype(np.float32), dtype=wp.vec3, device=self.device),
-                         "set": wp.array(s, dtype=wp.int32, device=self.device)}
-        self._mesh = object_mesh(asset, self.device)
+        dev = self.device
+        pos, sets, start, self.object_has_set = [], [], [0], []
+        for _, a in self.objects:
+            p, s = _region_samples(a, cfg.region_samples, cfg.seed)
+            pos.append(p)
+            sets.append(s)
+            start.append(start[-1] + len(p))
+            self.object_has_set.append([bool((s == k).any()) for k in range(3)])
+        self._samples = {"pos": wp.array(np.concatenate(pos).astype(np.float32), dtype=wp.vec3, device=dev),
+                         "set": wp.array(np.concatenate(sets), dtype=wp.int32, device=dev),
+                         "start": wp.array(np.array(start, np.int32), dtype=wp.int32, device=dev),
+                         "max_count": int(np.diff(start).max())}
+        self._meshes = [object_mesh(a, dev) for _, a in self.objects]
+        self._mesh_ids = wp.array(np.array([mesh.id for mesh in self._meshes], np.uint64), dtype=wp.uint64, device=dev)
+        self._world_object = wp.array(self.world_object.astype(np.int32), dtype=wp.int32, device=dev)
         self._graph = None
 
     # ---------------------------------------------------------------- set-up
+    def _template(self, newton, hand_builder, o: int):
+        """The model of one world holding object ``o``: the hand, then the object as a free body, with
+        the protocol's drives and contact materials; and its index tables."""
+        cfg = self.cfg
+        object_usd = self.objects[o][0]
+        tb = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+        newton.solvers.SolverMuJoCo.register_custom_attributes(tb)
+        tb.add_builder(hand_builder)
+        nh_bodies, nh_joints = tb.body_count, tb.joint_count
+        try:
+            tb.add_usd(object_usd)
+        except Exception as e:
+            raise CordexError(object_usd, f"Newton could not load the object ({str(e).splitlines()[0][:200]})") from None
+        if tb.body_count != nh_bodies + 1 or tb.joint_type[-1] != newton.JointType.FREE:
+            raise CordexError(object_usd, "expected one free rigid body")
+        tables = self._tables(tb, nh_bodies, nh_joints)
+        for j in range(nh_joints):
+            if tb.joint_type[j] in (newton.JointType.REVOLUTE, newton.JointType.PRISMATIC):
+                d = tb.joint_qd_start[j]
+                tb.joint_target_ke[d], tb.joint_target_kd[d], tb.joint_armature[d] = cfg.ke, cfg.kd, cfg.armature
+                if cfg.effort_limit is not None:
+                    tb.joint_effort_limit[d] = cfg.effort_limit
+        for s in range(tb.shape_count):
+            tb.shape_material_mu[s] = cfg.friction
+            tb.shape_material_ke[s], tb.shape_material_kd[s] = cfg.contact_ke, cfg.contact_kd
+            tb.shape_gap[s] = cfg.contact_gap
+        return tb, tables
+
     def _tables(self, tb, nh_bodies: int, nh_joints: int) -> _Tables:
         from .scenes.usd_io import prim_name
 
@@ -393,8 +506,8 @@ class Verifier:
         """(worlds, coords) joint coordinates with the hand at q_full and the object at inv(root pose)."""
         from .transforms import quat_conj, quat_rotate, wxyz_to_xyzw
 
-        t, n = self.tables, len(q_full)
-        Q = np.tile(t.template_q, (n, 1))
+        t = self.tables
+        Q = self._template_q.copy()
         Q[:, t.joint_coord] = q_full
         iq = quat_conj(np.asarray(root_quat, np.float64))
         Q[:, t.object_coord:t.object_coord + 3] = -quat_rotate(iq, np.asarray(root_pos, np.float64))
@@ -402,24 +515,24 @@ class Verifier:
         return Q
 
     def _proximity(self, state) -> np.ndarray:
-        from .kernels.proximity import region_proximity
+        from .kernels.verify_worlds import world_region_proximity
 
-        d = region_proximity(self._geoms, self._samples, self.tables.bodies_per_world, self.tables.object_body,
-                             state.body_q, self.worlds, 3)
-        return d.numpy()
+        return world_region_proximity(self._geoms, self._samples, self._world_object, self.tables.bodies_per_world,
+                                      self.tables.object_body, state.body_q, 3).numpy()
 
     def _hand_in_object(self, state) -> np.ndarray:
-        from .kernels.proximity import hand_in_object_depth
+        from .kernels.verify_worlds import world_hand_in_object_depth
 
-        return hand_in_object_depth(self._mesh.id, self._geoms, self.tables.bodies_per_world, self.tables.object_body,
-                                    state.body_q, self.worlds).numpy()
+        return world_hand_in_object_depth(self._mesh_ids, self._world_object, self._geoms, self.tables.bodies_per_world,
+                                          self.tables.object_body, state.body_q).numpy()
 
     def _object_pose(self, state) -> np.ndarray:
         bq = state.body_q.numpy().reshape(self.worlds, self.tables.bodies_per_world, 7)
         return bq[:, self.tables.object_body].astype(np.float64)
 
     def run(self, root_pos, root_quat, q, record: list[int] | None = None) -> dict:
-        """Verify up to ``num_grasps`` grasps (object-frame root poses, wxyz; actuated joint angles).
+        """Verify up to ``num_grasps`` grasps (object-frame root poses, wxyz; actuated joint angles),
+        grasp ``i`` on object ``grasp_object[i]``.
 
         Returns per-grasp arrays (see the module docstring) and, for grasps listed in ``record``
         (indices into this batch), their recordings under ``"recordings"``.
@@ -433,11 +546,13 @@ class Verifier:
         if not 1 <= n <= self.num_grasps:
             raise CordexError("verify", f"batch of {n} grasps for a model of {self.num_grasps}")
         pad = self.num_grasps - n
-        rp = np.concatenate([root_pos, np.repeat(root_pos[-1:], pad, 0)])
+        # padding worlds: the last grasp's hand, PAD_DISTANCE from its object
+        far = np.asarray(root_pos[-1:], np.float64) + np.array([[0.0, 0.0, PAD_DISTANCE]])
+        rp = np.concatenate([root_pos, np.repeat(far, pad, 0)])
         rq = np.concatenate([root_quat, np.repeat(root_quat[-1:], pad, 0)])
         qa = h.check_q(np.concatenate([q, np.repeat(q[-1:], pad, 0)]))
         rq = rq / np.linalg.norm(rq, axis=1, keepdims=True)
-        rep = self.num_dirs if cfg.mode == "parallel" else 1
+        rep = self.rep
         rp, rq, qa = (np.repeat(a, rep, 0) for a in (rp, rq, qa))
         W = self.worlds
         # opening and squeezing move only the closing joints (non-zero closing direction)
@@ -461,7 +576,7 @@ class Verifier:
             st.joint_q.assign(Q0.reshape(-1).astype(np.float32))
             st.joint_qd.zero_()
             newton.eval_fk(m, st.joint_q, st.joint_qd, st)
-        T = np.tile(t.template_q, (W, 1))
+        T = self._template_q.copy()
         T[:, t.joint_coord] = q_target
         self.control.joint_target_q.assign(T.reshape(-1).astype(np.float32))
         warm = getattr(getattr(self.solver, "mjw_data", None), "qacc_warmstart", None)
@@ -490,8 +605,8 @@ class Verifier:
         R0 = quat_conj(xyzw_to_wxyz(closed[:, 3:7]))  # inverse of the closed orientation
         inv_rq = quat_conj(rq)
         force_dirs = np.array([DIRECTIONS[d] for d in cfg.directions], np.float64)
-        # object axes at the start are the grasp frame's: world force = R(inv(root_quat)) @ e
-        magnitude = cfg.force_scale * self.object_mass
+        # object axes at the start are the grasp frame's: world force = R(inv(root_quat)) @ e, force_scale x the world's object mass
+        magnitude = (cfg.force_scale * self.world_mass)[:, None]
         phases = [None] if cfg.mode == "parallel" else range(self.num_dirs)
         for k in phases:
             if k is None:
@@ -515,13 +630,34 @@ class Verifier:
             rot = np.stack([rot[idx + c, c] for c in range(self.num_dirs)], 1)
             avoid_d = avoid_d.reshape(self.num_grasps, rep).min(1)
             finger_d, pen = finger_d[idx], pen[idx]
-        out = self._judge(disp[:n], rot[:n], pen[:n], finger_d[:n], avoid_d[:n])
+        out = self._judge(self.grasp_object[:n], disp[:n], rot[:n], pen[:n], finger_d[:n], avoid_d[:n])
         if rec_worlds:
             out["recordings"] = {w // rep: self._recording(np.array(frames[w]), rp[w], rq[w]) for w in rec_worlds}
         return out
 
-    def _judge(self, disp, rot, pen, finger_d, avoid_d) -> dict:
-        return judge(self.cfg, self.hand.fingers, self.asset.designated_fingers, self.has_set, disp, rot, pen, finger_d, avoid_d)
+    def _judge(self, grasp_object, disp, rot, pen, finger_d, avoid_d) -> dict:
+        """:func:`judge` of each object's grasps (its designated fingers and regions), put back in batch order."""
+        n = len(disp)
+        parts = {}
+        for o in dict.fromkeys(grasp_object.tolist()):
+            sel = np.nonzero(grasp_object == o)[0]
+            a = self.objects[o][1]
+            parts[o] = (sel, judge(self.cfg, self.hand.fingers, a.designated_fingers, self.object_has_set[o], disp[sel], rot[sel],
+                                   pen[sel], finger_d[sel], avoid_d[sel]))
+        out = {}
+        for k, first in next(iter(parts.values()))[1].items():
+            if k == "failure":
+                continue
+            arr = np.empty((n, *first.shape[1:]), first.dtype)
+            for sel, r in parts.values():
+                arr[sel] = r[k]
+            out[k] = arr
+        failure = [""] * n
+        for sel, r in parts.values():
+            for i, f in zip(sel.tolist(), r["failure"].tolist()):
+                failure[i] = f
+        out["failure"] = failure_array(failure)
+        return out
 
     def _recording(self, frames: np.ndarray, rp, rq) -> dict:
         """Frames (T, bodies, 7 xyzw) of one world, in the grasp's object frame (pos + wxyz)."""
@@ -536,6 +672,32 @@ class Verifier:
         quat_o = quat_mul(rqb.reshape(-1, 4), quat.reshape(-1, 4)).reshape(quat.shape)
         pose = np.concatenate([pos_o, quat_o], -1)
         return {"time": np.arange(T) * self.cfg.dt, "link_pose": pose[:, t.link_body], "object_pose": pose[:, t.object_body]}
+
+
+class Verifier(MixedVerifier):
+    """A batched Newton verification model for one hand, one object and a fixed number of grasps
+    (a :class:`MixedVerifier` whose worlds all hold ``asset``).
+
+    Build once, call :meth:`run` for every batch of up to ``num_grasps`` grasps (shorter batches
+    are padded; padding never changes the other worlds' results).
+    """
+
+    def __init__(self, hand, hand_usd: str, object_usd: str, asset, num_grasps: int, cfg: VerifyConfig | None = None,
+                 device=None):
+        if int(num_grasps) < 1:
+            raise CordexError("verify", "need at least one grasp per batch")
+        super().__init__(hand, hand_usd, [(object_usd, asset)], np.zeros(int(num_grasps), np.int64), cfg, device)
+        self.asset = asset
+        self.object_mass = float(self.world_mass[0])
+        self.has_set = self.object_has_set[0]
+        self._mesh = self._meshes[0]
+
+
+def failure_array(failure) -> np.ndarray:
+    """``failure`` strings as results files hold them: at least 96 characters wide, or as wide as the
+    longest (so a grasp's row reads the same whatever it was verified or saved with)."""
+    failure = [str(f) for f in failure]
+    return np.array(failure, dtype=f"<U{max([96, *map(len, failure)])}")
 
 
 def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pen, finger_d, avoid_d) -> dict:
@@ -579,7 +741,7 @@ def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pe
         failure.append(";".join(why))
     return {"success": stable & ~ejected & functional & ~avoid & pen_ok, "stable": stable, "functional": functional, "avoid_contact": avoid,
             "displacement": disp, "rotation": rot, "penetration": pen.astype(np.float64), "finger_distance": finger_d,
-            "avoid_distance": avoid_d.astype(np.float64), "failure": np.array(failure, dtype=f"<U{max([96, *map(len, failure)])}"),
+            "avoid_distance": avoid_d.astype(np.float64), "failure": failure_array(failure),
             "ejected": ejected}
 
 
