@@ -51,6 +51,11 @@ class TorchHandFK:
         root[:, :3, 3] = root_pos
         return {name: root @ t.get_matrix() for name, t in local.items()}
 
+    def link_stack(self, root_pos: torch.Tensor, root_quat: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """World 4x4 matrices (N, L, 4, 4) of every link, in the hand model's link order."""
+        mats = self.link_matrices(root_pos, root_quat, q)
+        return torch.stack([mats[l.name] for l in self.hand.links], dim=1)
+
     def points(self, root_pos, root_quat, q):
         """World positions and normals (N, P, 3) of all annotated points (the hand's point table)."""
         mats = self.link_matrices(root_pos, root_quat, q)
@@ -58,6 +63,23 @@ class TorchHandFK:
         x = torch.einsum("npij,pj->npi", M[..., :3, :3], self.point_pos) + M[..., :3, 3]
         nrm = torch.einsum("npij,pj->npi", M[..., :3, :3], self.point_normal)
         return x, nrm
+
+
+def quat_wxyz_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product a * b of (w, x, y, z) quaternions (..., 4)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def rotvec_to_quat_wxyz(v: torch.Tensor) -> torch.Tensor:
+    """(w, x, y, z) quaternions (..., 4) of rotation vectors (..., 3) (axis times angle, radians)."""
+    angle = v.norm(dim=-1, keepdim=True)
+    half = 0.5 * angle
+    # sin(a/2)/a, with its series near 0
+    k = torch.where(angle > 1e-8, torch.sin(half) / angle.clamp_min(1e-30), 0.5 - angle * angle / 48.0)
+    return torch.cat([torch.cos(half), v * k], -1)
 
 
 def as_tensor(x, like: TorchHandFK) -> torch.Tensor:
