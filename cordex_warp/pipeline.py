@@ -11,7 +11,7 @@ run's manifest, so a re-run resumes every stage where it stopped):
 ``contacts``  contact candidates per object: the demo's contacts transferred to it (or, with
               ``contacts.source=regions``, from its labelled regions: an oracle)
 ``adapt``     grasps per object and hand, optimised in Warp kernels
-``verify``    every grasp checked in a batched Newton simulation
+``verify``    every grasp checked in a batched Newton simulation, batches spanning objects
 ``scenes``    per object its best verified grasp as a USD scene; a viewer page per hand
 ``render``    RGB-D views of every object
 
@@ -204,7 +204,7 @@ def _object_jobs(run: RunDir, s: RunSettings, device) -> dict:
     from .jobs import Shard, StageJob
     from .render import render_job
     from .transfer import transfer_job
-    from .verify import default_batch, verify_job
+    from .verify import default_batch, verify_job, verify_shards
 
     reg = run.objects
     ids = list(reg)
@@ -230,16 +230,15 @@ def _object_jobs(run: RunDir, s: RunSettings, device) -> dict:
     adapt = [adapt_job(s.adapt, h, None, objs, out_of=lambda i, h=h: f"grasps/{h}/{i}.npz") for h in hands]
     jobs["adapt"] = StageJob(name="adapt", settings=adapt[0].settings, unit="grasps", fn=adapt[0].fn,
                              shards=tuple(x for j in adapt for x in j.shards))
+    # per hand, the objects in id order packed whole into batches of up to verify.batch grasps (a
+    # batch spans as many objects as fit, each world holding its grasp's object): one shard each,
+    # writing each object's results file
     batch = int(s.verify.batch or default_batch(device))
     vshards = []
     for h in hands:
-        for i in ids:
-            g = f"grasps/{h}/{i}.npz"
-            args = {"grasps": g, "object": reg[i]["path"], "hand_usd": f"hands/{h}.usda", "hand": h, "hand_file": None,
-                    "object_id": i, "indices": list(range(s.adapt.num)), "batch": batch, "record": [], "recordings": {},
-                    "output": f"verify/{h}/{i}.npz"}
-            vshards.append(Shard(key=f"{h}/{i}", args=args, inputs=(g, reg[i]["path"], f"hands/{h}.usda"),
-                                 outputs=(args["output"],), size=s.adapt.num, gpu=1.0))
+        sets = [{"grasps": f"grasps/{h}/{i}.npz", "indices": list(range(s.adapt.num)), "objects": {i: reg[i]["path"]},
+                 "output": f"verify/{h}/{i}.npz"} for i in ids]
+        vshards += verify_shards(sets, batch, key_prefix=f"{h}/", hand=h, hand_usd=f"hands/{h}.usda")
     jobs["verify"] = verify_job(s.verify, vshards)
     sshards = []
     for h in hands:

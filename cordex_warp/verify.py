@@ -1,13 +1,20 @@
 """Verify: grasps checked in a batched Newton simulation, and the resumable verification job.
 
-The model (Newton's ``Model`` built once per object and batch size, reused for every batch) has
-one world per grasp (``mode="sequence"``: the six pushes one after the other, as in D(R,O)'s
-check) or one world per grasp and direction (``mode="parallel"``: each push starts from the
-closed grasp). Each world holds the hand with its palm fixed at the world origin (so all worlds
-share one static model) and the object as a free body placed at the inverse of the grasp's root
-pose; gravity is off, so this frame is as good as the object's. The solver is Newton's
-``SolverMuJoCo`` (MuJoCo Warp backend) with Newton's collision pipeline, the step recorded as a
-CUDA graph on GPUs.
+The model (Newton's ``Model`` of one batch: :class:`MixedVerifier`, or :class:`Verifier` for
+one object) has one world per grasp (``mode="sequence"``: the six pushes one after the other, as
+in D(R,O)'s check) or one world per grasp and direction (``mode="parallel"``: each push starts
+from the closed grasp). Each world holds the hand with its palm fixed at the world origin and its
+grasp's object as a free body placed at the inverse of the grasp's root pose (gravity is off, so
+this frame is as good as the object's); the worlds of a batch may hold different objects, each
+with its own collision pieces, mass and inertia, push force, region samples and mesh. Worlds never
+interact, so a grasp's results do not depend on the batch it was verified in (bit for bit on the
+CPU). The solver is Newton's ``SolverMuJoCo`` (MuJoCo Warp backend) with Newton's collision
+pipeline, the step recorded as a CUDA graph on GPUs.
+
+The job (:func:`verify_grasp_set`, and the ``verify`` stage of ``cordex run``) cuts the grasps
+into batches of ``verify.batch`` grasps (4096 on a GPU, 128 on the CPU) that span objects: a grasp
+set's grasps in object order (:func:`verify_grasp_set`), or whole objects packed in id order
+(:func:`verify_shards`, one results file per object); each batch is a shard of the job.
 
 Protocol (defaults: D(R,O)'s Isaac Gym check, see ``../shared/REFERENCE.md``): joints PD-driven
 (ke 1000, kd 200), friction 3; start 25 % opened towards the hand's open pose, close for 100 steps
@@ -145,7 +152,7 @@ class VerifyConfig:
     contacts_per_world: int = setting(128, min=1, cli=False, help="contact slots per world")
     region_samples: int = setting(1024, min=1, cli=False, help="surface samples per region for the proximity checks")
     seed: int = setting(0, min=0, help="random seed of the region samples")
-    batch: int | None = setting(None, min=1, help="grasps per batch (none: 4096 on a GPU, 8 on the CPU)")
+    batch: int | None = setting(None, min=1, help="grasps per batch, spanning objects (none: 4096 on a GPU, 128 on the CPU)")
 
     def __post_init__(self):
         validate(self)
@@ -240,7 +247,7 @@ def _finger_links(hand) -> list[set]:
 def _farthest_points(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
     """The picks of :func:`cordex_warp.geometry.farthest_point_sampling`, index for index (the same
     float64 distances, ``sqrt((dx dx + dy dy) + dz dz)`` as ``np.linalg.norm`` sums a row of three),
-    some five times faster: the coordinates as three contiguous arrays, no reduction along a short
+    about six times faster: the coordinates as three contiguous arrays, no reduction along a short
     axis. ``tests/test_verify.py`` holds the two to the same picks."""
     points = np.asarray(points, np.float64)
     if n >= len(points):
@@ -317,7 +324,7 @@ class MixedVerifier:
     avoidance and penetration checks. Worlds never interact: a grasp's results are the same whatever
     the other worlds hold, bit for bit on the CPU (``tests/test_verify.py`` checks this against
     single-object batches). Consecutive worlds of one object are one replication of a model of the
-    hand and that object, so a batch of one object builds as it always did.
+    hand and that object (a batch of one object is one replication, and verifies as before, bit for bit).
 
     Build once, call :meth:`run` for every batch of up to ``num_grasps`` grasps; a shorter batch
     fills the first worlds, and the others hold the hand ``PAD_DISTANCE`` from their object.
@@ -767,7 +774,9 @@ class VerifyResults:
         return self
 
     def save(self, path: str):
-        atomic_savez(path, meta=np.array(json.dumps(self.meta)), **{k: self.arrays[k] for k in RESULT_ARRAYS})
+        arrays = {k: self.arrays[k] for k in RESULT_ARRAYS}
+        arrays["failure"] = failure_array(arrays["failure"])  # as wide as its own longest: the bytes do not depend on the batches
+        atomic_savez(path, meta=np.array(json.dumps(self.meta)), **arrays)
 
     @staticmethod
     def load(path: str) -> "VerifyResults":
@@ -821,17 +830,55 @@ def _resolve_hand(meta: dict, hand_arg: str | None, grasps_path: str):
     raise CordexError(grasps_path, f"hand '{name}' is not built in and its source '{src}' is missing; pass --hand")
 
 
-def _batches(object_index: np.ndarray, batch: int) -> list[tuple[int, np.ndarray]]:
-    """(object, grasp indices) batches of at most ``batch`` grasps, one object each, in a fixed order."""
-    out = []
-    for o in np.unique(object_index):
-        idx = np.nonzero(object_index == o)[0]
-        out += [(int(o), idx[i:i + batch]) for i in range(0, len(idx), batch)]
-    return out
+def _batches(object_index: np.ndarray, batch: int) -> list[np.ndarray]:
+    """Grasp indices in batches of at most ``batch``: the grasps in object order (then in index
+    order) cut in turn, so that a batch spans as many objects as fit."""
+    order = np.argsort(np.asarray(object_index), kind="stable")
+    return [order[i:i + batch] for i in range(0, len(order), batch)]
+
+
+def pack_sets(sizes, batch: int) -> list[list[int]]:
+    """Consecutive groups of items (``sizes[i]`` grasps each) of at most ``batch`` grasps, filled in
+    order: a group takes items while they fit; an item larger than a batch is a group of its own."""
+    groups, total = [], 0
+    for i, n in enumerate(sizes):
+        if not groups or total + int(n) > batch:
+            groups.append([])
+            total = 0
+        groups[-1].append(i)
+        total += int(n)
+    return groups
 
 
 def default_batch(device) -> int:
-    return 4096 if wp.get_device(device).is_cuda else 8
+    """Grasps per batch unless ``verify.batch`` says: 4096 on a GPU; 128 on the CPU, where a step's
+    fixed cost (some 380 kernel launches) stops mattering against the worlds' own work (see
+    ``benchmarks/bench_verify_mixed.py``)."""
+    return 4096 if wp.get_device(device).is_cuda else 128
+
+
+def verify_shards(sets: list[dict], batch: int, key_prefix: str = "", hand: str | None = None, hand_file: str | None = None,
+                  hand_usd: str | None = None, clamp: bool = False) -> list:
+    """The Verify stage's shards: grasp sets in order, whole, packed into shards of at most ``batch``
+    grasps (:func:`pack_sets`), each verified in batches that span the objects of its sets.
+
+    ``sets``: each ``grasps`` (a grasp file), ``indices`` (its grasps to verify), ``objects``
+    ({object id: object file} of those grasps), ``output`` (their results file), and optionally
+    ``record`` (grasp indices to record) and ``recordings`` ({grasp index: path}); paths are
+    relative to the job's root. Keys are ``key_prefix`` and the shard's number."""
+    from .jobs import Shard
+
+    shards = []
+    for b, group in enumerate(pack_sets([len(s["indices"]) for s in sets], batch)):
+        mine = [{"grasps": s["grasps"], "indices": [int(i) for i in s["indices"]], "objects": dict(s["objects"]),
+                 "output": s["output"], "record": [int(i) for i in s.get("record") or []],
+                 "recordings": dict(s.get("recordings") or {})} for s in (sets[i] for i in group)]
+        args = {"hand": hand, "hand_file": hand_file, "hand_usd": hand_usd, "batch": int(batch), "clamp": bool(clamp), "sets": mine}
+        inputs = [x for s in mine for x in (s["grasps"], *s["objects"].values())] + [hand_usd] + ([hand_file] if hand_file else [])
+        outputs = [x for s in mine for x in (s["output"], *s["recordings"].values())]
+        shards.append(Shard(key=f"{key_prefix}{b:05d}", args=args, inputs=tuple(dict.fromkeys(inputs)), outputs=tuple(outputs),
+                            size=sum(len(s["indices"]) for s in mine), gpu=1.0))
+    return shards
 
 
 def results_meta(cfg: VerifyConfig, hand, gs, grasps_path: str, out: str, sha: str, designated: dict) -> dict:
@@ -869,11 +916,13 @@ def check_grasp_objects(gs, grasps_path: str, object_ids=None) -> dict:
 
 
 def verify_shard(ctx, shard, settings) -> dict:
-    """Shard function of the Verify stage: grasps ``indices`` of one object of a grasp set.
+    """Shard function of the Verify stage (shards from :func:`verify_shards`): the grasps of its
+    grasp sets in batches of up to ``batch`` grasps, each batch one :class:`MixedVerifier` whose
+    worlds hold the objects of their grasps (one model of a batch's objects, reused by the next
+    batch if it holds the same), then one results file per set, its grasps in index order.
 
-    ``args``: ``grasps``, ``object``, ``hand_usd`` (relative paths), ``hand`` (built-in name) or
-    ``hand_file``, ``object_id``, ``indices``, ``batch``, ``record`` (grasp indices to record),
-    ``output`` (a results file of these grasps) and ``recordings`` (their relative paths)."""
+    ``args``: ``hand`` (built-in name) or ``hand_file``, ``hand_usd`` (relative paths), ``batch``,
+    ``clamp``, and ``sets`` (see :func:`verify_shards`)."""
     from .config import from_dict
     from .grasps import GraspSet
     from .hands import load_hand
@@ -884,35 +933,70 @@ def verify_shard(ctx, shard, settings) -> dict:
     a = shard.args
     cfg = from_dict(VerifyConfig, settings["verify"], "verify settings")
     device = init_warp(ctx.device)
-    gpath = ctx.path(a["grasps"])
     hand = load_hand(a["hand"]) if a.get("hand") else load_hand(ctx.path(a["hand_file"]))
-    gs = GraspSet.load(gpath).within_limits(hand, gpath, a.get("clamp", False))
-    asset = read_object_usd(ctx.path(a["object"]))
-    idx = np.asarray(a["indices"], np.int64)
+    hand_usd = ctx.path(a["hand_usd"])
     batch = int(a["batch"])
-    arr = gs.arrays
-    v = Verifier(hand, ctx.path(a["hand_usd"]), ctx.path(a["object"]), asset, min(batch, len(idx)), cfg, device)
-    parts, t_sim = [], 0.0
-    rec = set(a.get("record") or [])
-    for c in range(0, len(idx), batch):
-        ii = idx[c:c + batch]
-        want = [j for j, gi in enumerate(ii.tolist()) if gi in rec]
+    objects, slot_of, sets = [], {}, []  # objects: (file, asset, id), one entry per object file
+    rows = {"set": [], "index": [], "slot": [], "root_pos": [], "root_quat": [], "q": []}
+    for k, s in enumerate(a["sets"]):
+        gpath = ctx.path(s["grasps"])
+        gs = GraspSet.load(gpath).within_limits(hand, gpath, a.get("clamp", False))
+        idx = np.asarray(s["indices"], np.int64)
+        ids = gs.object_ids
+        oid = [ids[o] for o in gs.arrays["object_index"][idx]]
+        for i in dict.fromkeys(oid):
+            rel = s["objects"][i]
+            if rel not in slot_of:
+                slot_of[rel] = len(objects)
+                objects.append((ctx.path(rel), read_object_usd(ctx.path(rel)), i))
+        sets.append((gpath, gs, idx))
+        rows["set"] += [k] * len(idx)
+        rows["index"] += idx.tolist()
+        rows["slot"] += [slot_of[s["objects"][i]] for i in oid]
+        for key in ("root_pos", "root_quat", "q"):
+            rows[key].append(gs.arrays[key][idx])
+    slot = np.asarray(rows["slot"], np.int64)
+    grasp = {key: np.concatenate(rows[key]) for key in ("root_pos", "root_quat", "q")}
+    where = {(k, i): j for j, (k, i) in enumerate(zip(rows["set"], rows["index"]))}  # (set, grasp index) -> row
+    rec = {where[(k, int(i))]: (k, int(i)) for k, s in enumerate(a["sets"]) for i in s.get("record") or []}
+    parts, t_sim, t_build, v, v_key = [], 0.0, 0.0, None, None
+    for c in range(0, len(slot), batch):
+        rows_c = np.arange(c, min(c + batch, len(slot)))
+        used = list(dict.fromkeys(slot[rows_c].tolist()))  # this batch's objects, in order of first use
+        key = tuple(slot[rows_c].tolist())
+        if key != v_key:
+            v = None  # free the last model first
+            t = time.perf_counter()
+            v = MixedVerifier(hand, hand_usd, [objects[o][:2] for o in used], [used.index(o) for o in key], cfg, device)
+            t_build += time.perf_counter() - t
+            v_key = key
+        want = [j for j, r in enumerate(rows_c.tolist()) if r in rec]
         t = time.perf_counter()
-        res = v.run(arr["root_pos"][ii], arr["root_quat"][ii], arr["q"][ii], record=want)
+        res = v.run(grasp["root_pos"][rows_c], grasp["root_quat"][rows_c], grasp["q"][rows_c], record=want)
         t_sim += time.perf_counter() - t
         for j, recd in res.pop("recordings", {}).items():
-            gi = int(ii[j])
-            path = ctx.path(a["recordings"][str(gi)])
+            k, gi = rec[int(rows_c[j])]
+            path = ctx.path(a["sets"][k]["recordings"][str(gi)])
             os.makedirs(os.path.dirname(path), exist_ok=True)
+            obj = objects[slot[rows_c[j]]][0]
             atomic_savez(path, hand=np.array(hand.name), grasp_index=np.array(gi),
-                         object=np.array(os.path.relpath(ctx.path(a["object"]), os.path.dirname(path))), **recd)
-        parts.append(VerifyResults({}, {"grasp_index": ii, **res}))
-    out = ctx.path(a["output"])
-    meta = results_meta(cfg, hand, gs.select(idx), gpath, out, sha256_file(gpath),
-                        {a["object_id"]: list(asset.designated_fingers)})
-    res = VerifyResults.concat(parts, meta)
-    res.save(out)
-    return {**res.counts(), "object": a["object_id"], "simulate_seconds": round(t_sim, 4), "ejection_bound_m": meta["ejection_bound"]}
+                         object=np.array(os.path.relpath(obj, os.path.dirname(path))), **recd)
+        parts.append(res)
+    res = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    set_of = np.asarray(rows["set"])
+    counts = {}
+    for k, (s, (gpath, gs, idx)) in enumerate(zip(a["sets"], sets)):
+        mine = np.nonzero(set_of == k)[0]
+        out = ctx.path(s["output"])
+        sub = gs.select(idx)
+        designated = {o["id"]: list(objects[slot_of[s["objects"][o["id"]]]][1].designated_fingers) for o in sub.meta["objects"]}
+        meta = results_meta(cfg, hand, sub, gpath, out, sha256_file(gpath), designated)
+        r = VerifyResults.concat([VerifyResults({}, {"grasp_index": idx, **{key: arr[mine] for key, arr in res.items()}})], meta)
+        r.save(out)
+        for key, n in r.counts().items():
+            counts[key] = counts.get(key, 0) + n
+    return {**counts, "objects": [o[2] for o in objects], "batches": len(parts), "simulate_seconds": round(t_sim, 4),
+            "build_seconds": round(t_build, 4), "ejection_bound_m": [round(float(b), 6) for b in ejection_bound(cfg)]}
 
 
 def verify_job(cfg: VerifyConfig, shards: list) -> "StageJob":  # noqa: F821
@@ -926,16 +1010,18 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
                      progress=None, executor=None, clamp: bool = False, warn=None) -> dict:
     """Verify every grasp of a grasp set into the results file ``out`` (.npz), resumably.
 
-    Finished batches (one object each) are kept in ``<out>.parts/`` (each written atomically and
-    recorded with the hashes of the grasp set, hand and object it was made from) until every
-    batch is done; a killed run picks up there; a run with other settings is refused unless
+    The grasps are verified in batches of ``batch`` grasps (``verify.batch``, else
+    :func:`default_batch`) in object order, so a batch spans as many objects as fit (each world holds
+    its grasp's object, :class:`MixedVerifier`); the results do not depend on the batching. Finished
+    batches are kept in ``<out>.parts/`` (each written atomically and recorded with the hashes of the
+    grasp set, hand and objects it was made from) until every batch is done; a killed run picks up there; a run with other settings is refused unless
     ``restart``; the results file appears, whole, at the end."""
     import dataclasses as dc
     import shutil
 
     from .grasps import GraspSet
     from .hands import export_hand
-    from .jobs import Ledger, Shard, check_settings, removed_if_nothing_done, run_stage
+    from .jobs import Ledger, check_settings, removed_if_nothing_done, run_stage
     from .npz_io import sha256_file
     from .scenes.object_usd import read_object_usd
     from .warp_setup import init_warp
@@ -981,18 +1067,17 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
         if export_usd:
             hand_usd = os.path.join(parts, f"{h.name}.usda")
         rel = lambda p: os.path.relpath(os.path.abspath(p), led.root)  # noqa: E731
-        shards = []
-        for b, (o, idx) in enumerate(_batches(oi, bsize)):
-            oid = objects[o]["id"]
-            want = [i for i in rec if i in set(idx.tolist())]
-            recs = {str(i): rel(os.path.join(rec_dir, f"grasp_{i:05d}.npz")) for i in want}
-            args = {"grasps": rel(grasps_path), "object": rel(paths[oid]), "hand_usd": rel(hand_usd), "hand": builtin,
-                    "hand_file": rel(hand_file) if hand_file else None, "object_id": oid, "indices": idx.tolist(),
-                    "batch": bsize, "record": want, "recordings": recs, "output": os.path.join("shards", f"batch_{b:05d}.npz"),
-                    "clamp": bool(clamp)}
-            inputs = [args["grasps"], args["object"], args["hand_usd"]] + ([args["hand_file"]] if hand_file else [])
-            shards.append(Shard(key=f"{b:05d}", args=args, inputs=tuple(dict.fromkeys(inputs)),
-                                outputs=(args["output"], *recs.values()), size=len(idx), gpu=1.0))
+        sets = []
+        for b, idx in enumerate(_batches(oi, bsize)):
+            mine = set(idx.tolist())
+            want = [i for i in rec if i in mine]
+            sets.append({"grasps": rel(grasps_path), "indices": idx.tolist(),
+                         "objects": {objects[o]["id"]: rel(paths[objects[o]["id"]]) for o in dict.fromkeys(oi[idx].tolist())},
+                         "output": os.path.join("shards", f"batch_{b:05d}.npz"), "record": want,
+                         "recordings": {str(i): rel(os.path.join(rec_dir, f"grasp_{i:05d}.npz")) for i in want}})
+        # each batch is a set of bsize grasps (the last one fewer), so a shard of its own
+        shards = verify_shards(sets, bsize, hand=builtin, hand_file=rel(hand_file) if hand_file else None, hand_usd=rel(hand_usd),
+                               clamp=clamp)
         job = verify_job(cfg, shards)
         hint = "rerun with --restart or pick another --out"
         check_settings(led, job, hint)  # before anything is written
@@ -1022,6 +1107,6 @@ def load_results(path: str) -> tuple[dict, dict]:
     return r.meta, r.arrays
 
 
-__all__ = ["VerifyConfig", "VerifyMode", "Backend", "Direction", "Verifier", "VerifyResults", "verify_grasp_set",
-           "verify_job", "verify_shard", "load_results", "DIRECTIONS", "push_reach", "ejection_bound", "ejections",
-           "describe_ejections", "judge", "EJECTION_SAFETY"]
+__all__ = ["VerifyConfig", "VerifyMode", "Backend", "Direction", "Verifier", "MixedVerifier", "VerifyResults", "verify_grasp_set",
+           "verify_job", "verify_shard", "verify_shards", "pack_sets", "default_batch", "load_results", "DIRECTIONS", "push_reach",
+           "ejection_bound", "ejections", "describe_ejections", "judge", "failure_array", "EJECTION_SAFETY"]

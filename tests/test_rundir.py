@@ -12,11 +12,12 @@ import pytest
 
 from cordex_warp.errors import CordexError
 
-# a small run: three objects, one hand, short optimisation and verification, many small shards
+# a small run: three objects, one hand, short optimisation and verification, many small shards (verify: batches of
+# 4 grasps, so two objects of two grasps in the first, the third in the second)
 ARGS = ["--count", "1", "--category", "drill", "--category", "hammer", "--category", "syringe", "--hand", "inspire",
         "--grasps", "2", "--iterations", "10", "--views", "4", "--no-newton",
         "--set", "adapt.objects_per_shard=1", "--set", "adapt.num_samples=256", "--set", "verify.close_steps=10",
-        "--set", "verify.push_steps=10", "--set", "render.width=48", "--set", "render.height=32",
+        "--set", "verify.push_steps=10", "--set", "verify.batch=4", "--set", "render.width=48", "--set", "render.height=32",
         "--set", "render.points=64", "--set", "render.shard_size=1"]
 
 
@@ -251,3 +252,18 @@ def test_process_executor_gives_the_local_bytes(reference, tmp_path, device, on_
         assert [f for f in ref if ref[f] != got[f]] == []
     r = cordex("run", "--out", tmp_path / "x", "--workers", "2", check=False)
     assert r.returncode == 2 and "only with --executor processes" in r.stderr
+
+
+def test_verify_stage_batches_span_objects(reference):
+    """The verify stage packs whole objects into batches of ``verify.batch`` grasps, one shard each, every
+    object with its own results file: here the first two objects in one batch, the third in the next."""
+    from cordex_warp.verify import VerifyResults
+
+    man = json.load(open(reference / "run.json"))
+    shards = man["stages"]["verify"]["shards"]
+    assert sorted(shards) == ["inspire/00000", "inspire/00001"]
+    assert sorted(shards["inspire/00000"]["outputs"]) == ["verify/inspire/drill_s0_0000.npz", "verify/inspire/hammer_s0_0000.npz"]
+    assert sorted(shards["inspire/00000"]["summary"]["objects"]) == ["drill_s0_0000", "hammer_s0_0000"]
+    for oid in man["objects"]:
+        res = VerifyResults.load(str(reference / "verify" / "inspire" / f"{oid}.npz"))
+        assert [o["id"] for o in res.meta["objects"]] == [oid] and len(res) == 2

@@ -463,3 +463,177 @@ def test_verify_command_names_the_ejection_bound(tmp_path, monkeypatch):
             "the pushes can move a free object: a contact blow-up, not a slip)") in out
     s = json.loads(_cli("verify", tmp_path / "g.npz", "--out", tmp_path / "r.npz", "--device", "cpu", "--json").stdout)
     assert s["ejected"] == 2 and s["ejection_bound_m"][0] == 0.5
+
+
+# ----------------------------------------------------------------------------------- batches that span objects
+def box_asset(name, half, density, functional="all", avoid=None, fingers=("thumb", "index"), pieces=1):
+    """A box of half extents ``half`` (regions as :func:`bar_asset`), its collision in ``pieces`` convex pieces along x."""
+    half = np.asarray(half, float)
+    m = trimesh.creation.box(2 * half)
+    n = np.asarray(m.face_normals)
+
+    def faces(spec):
+        if isinstance(spec, str):
+            return np.arange(len(m.faces))
+        return np.nonzero(n @ np.asarray(spec, float) > 0.9)[0]
+
+    regions = {"functional_grip": faces(functional)}
+    if avoid is not None:
+        regions["avoid_part"] = faces(avoid)
+    w = 2 * half[0] / pieces
+    parts = [np.asarray(trimesh.creation.box([w, 2 * half[1], 2 * half[2]]).vertices) + [-half[0] + (k + 0.5) * w, 0, 0]
+             for k in range(pieces)]
+    a = ObjectAsset(name, "test", np.asarray(m.vertices), np.asarray(m.faces), np.full((len(m.faces), 3), 0.6), regions, parts,
+                    fingers)
+    return a.compute_mass_properties(density)
+
+
+@pytest.fixture(scope="module")
+def three_objects(tmp_path_factory, hands):
+    """Three objects the bar grasps fit, each unlike the others: the bar; a longer bar three times as dense in two
+    collision pieces, its functional region at the end away from the hand and its avoidance region where the index
+    finger rests; the bar at half the density, only the thumb designated. [(path, asset)]"""
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    normals = np.vstack([np.eye(3), -np.eye(3)])
+    slab = [(nn * HALF, np.where(nn != 0, 1e-4, HALF)) for nn in normals]
+    index_links = {i for i, l in enumerate(h.links) if l.name.startswith("index")}
+    far_end = normals[int(np.argmax([hand_box_clearance(h, rp[0], rq[0], q[0], None, c, hh) for c, hh in slab]))]
+    touched = normals[int(np.argmin([hand_box_clearance(h, rp[0], rq[0], q[0], index_links, c, hh) for c, hh in slab]))]
+    d = tmp_path_factory.mktemp("three")
+    assets = [box_asset("bar", HALF, 500.0),
+              box_asset("long_bar", [0.065, HALF[1], HALF[2]], 1500.0, functional=far_end, avoid=touched, pieces=2),
+              box_asset("light_bar", HALF, 250.0, fingers=("thumb",))]
+    out = []
+    for a in assets:
+        p = str(d / f"{a.name}.usda")
+        write_object_usd(a, p)
+        out.append((p, a))
+    return out
+
+
+RESULT_KEYS = ("success", "stable", "functional", "avoid_contact", "ejected", "failure", "displacement", "rotation",
+               "penetration", "finger_distance", "avoid_distance")
+
+
+@pytest.mark.parametrize("mode", ["sequence", "parallel"])
+def test_mixed_batches_give_each_grasp_its_single_object_results(hands, exported, three_objects, mode, device, on_cpu):
+    """The oracle of mixed batches: the same grasps verified one object per batch and in one batch whose
+    worlds hold different objects (interleaved, and a shorter padded batch) give the same results, bit for
+    bit on the CPU; and each world's object is its own (regions, designated fingers, mass, collision pieces)."""
+    from cordex_warp.verify import MixedVerifier, Verifier, VerifyConfig
+
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    grasps = [0, 1]  # the closed grasp, the opened hand
+    cfg = VerifyConfig(**SHORT, mode=mode)
+    single = [Verifier(h, exported[("inspire", "usd")], p, a, 2, cfg, device).run(rp[grasps], rq[grasps], q[grasps])
+              for p, a in three_objects]
+    order = [(1, 0), (0, 1), (2, 0), (0, 0), (2, 1), (1, 1)]  # (object, grasp), objects interleaved
+    pick = [grasps[g] for _, g in order]
+    v = MixedVerifier(h, exported[("inspire", "usd")], three_objects, [o for o, _ in order], cfg, device)
+    mixed = v.run(rp[pick], rq[pick], q[pick])
+    padded = v.run(rp[pick[:4]], rq[pick[:4]], q[pick[:4]])
+    assert len(padded["success"]) == 4
+    for j, (o, g) in enumerate(order):
+        want = {k: single[o][k][g] for k in RESULT_KEYS}
+        assert_same_results({k: mixed[k][j] for k in RESULT_KEYS}, want, on_cpu)
+        if j < 4:
+            assert_same_results({k: padded[k][j] for k in RESULT_KEYS}, want, on_cpu)
+    # each world holds its grasp's object: its mass (the push is force_scale x it), its regions and fingers
+    masses = np.array([a.mass for _, a in three_objects])
+    np.testing.assert_allclose(v.world_mass, np.repeat(masses[[o for o, _ in order]], v.rep), rtol=1e-6)
+    bar, long_bar, light = single
+    assert bar["success"][0] and bar["functional"][0] and not bar["avoid_contact"][0]
+    assert not long_bar["functional"][0] and long_bar["avoid_contact"][0] and not long_bar["success"][0]
+    assert light["functional"][0] and "index" not in light["failure"][1]  # the thumb alone is designated
+    if mode == "sequence":  # (in parallel the short pushes move a free object less than the threshold)
+        assert not any(r["stable"][1] for r in single)  # the opened hand holds none
+
+
+def _grasp_set_file(path, h, objects, rp, rq, q, object_index):
+    n = len(q)
+    meta = {"hand": h.name, "hand_source": "builtin", "actuated": list(h.actuated), "joints": h.joint_names,
+            "fingers": list(h.fingers), "terms": [], "objects": [{"id": a.name, "name": a.name, "path": p} for p, a in objects]}
+    f = len(h.fingers)
+    arrays = dict(root_pos=rp, root_quat=rq, q=q, q_full=h.full_q(q), object_index=np.asarray(object_index, np.int32),
+                  hand_point=np.zeros((n, f), np.int32), object_candidate=np.full((n, f), -1, np.int32),
+                  terms=np.zeros((n, 0)), energy=np.zeros(n), energy_initial=np.zeros(n),
+                  contact_distance=np.zeros((n, f)), target_distance=np.zeros((n, f)), penetration=np.zeros(n))
+    save_grasps(str(path), meta, arrays)
+    return str(path)
+
+
+def test_verify_job_batches_span_objects_and_resumes_with_the_same_results(hands, three_objects, tmp_path, device, on_cpu):
+    """``cordex verify`` of a grasp set on three objects: batches of one grasp, of three (spanning objects, one object's
+    grasps in two batches) and of all six give the same results file arrays; killed after its first mixed batch, a
+    run resumes to the same."""
+    from cordex_warp.verify import VerifyConfig, load_results, verify_grasp_set
+
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    pick = [0, 1, 0, 2, 1, 0]
+    gp = _grasp_set_file(tmp_path / "g.npz", h, three_objects, rp[pick], rq[pick], q[pick], [2, 0, 1, 0, 1, 2])
+    cfg = VerifyConfig(**SHORT)
+    out = {}
+    for b in (1, 3, 6):
+        s = verify_grasp_set(gp, str(tmp_path / f"b{b}.npz"), cfg, device=device, batch=b)
+        assert s["batches"] == -(-6 // b) and s["grasps"] == 6 and s["simulated"] == 6
+        out[b] = load_results(str(tmp_path / f"b{b}.npz"))
+    for b in (3, 6):
+        assert_same_results({k: out[b][1][k] for k in RESULT_KEYS}, {k: out[1][1][k] for k in RESULT_KEYS}, on_cpu)
+        assert [o["designated_fingers"] for o in out[b][0]["objects"]] == [["thumb", "index"], ["thumb", "index"], ["thumb"]]
+    np.testing.assert_array_equal(out[3][1]["grasp_index"], np.arange(6))
+    assert out[3][1]["failure"].dtype == out[1][1]["failure"].dtype  # as wide whatever the batches
+
+    class Killed(Exception):
+        pass
+
+    class kill_after_first:
+        def __init__(self, *args):
+            pass
+
+        def update(self, n):
+            raise Killed
+
+        def close(self):
+            pass
+
+    res = str(tmp_path / "killed.npz")
+    with pytest.raises(Killed):
+        verify_grasp_set(gp, res, cfg, device=device, batch=3, progress=kill_after_first)
+    s = verify_grasp_set(gp, res, cfg, device=device, batch=3)
+    assert s["resumed"] == 3 and s["simulated"] == 3
+    _, a = load_results(res)
+    assert_same_results({k: a[k] for k in RESULT_KEYS}, {k: out[3][1][k] for k in RESULT_KEYS}, on_cpu)
+
+
+def test_verify_shards_pack_whole_objects_into_batches():
+    from cordex_warp.verify import pack_sets, verify_shards
+
+    assert pack_sets([4] * 5, 8) == [[0, 1], [2, 3], [4]]
+    assert pack_sets([4] * 5, 4) == [[0], [1], [2], [3], [4]]  # one object a batch: the per-object layout
+    assert pack_sets([3, 10, 2, 2, 5], 6) == [[0], [1], [2, 3], [4]]  # too big for a batch: alone
+    sets = [{"grasps": f"grasps/inspire/o{i}.npz", "indices": [0, 1, 2, 3], "objects": {f"o{i}": f"objects/o{i}.usda"},
+             "output": f"verify/inspire/o{i}.npz"} for i in range(3)]
+    shards = verify_shards(sets, 8, key_prefix="inspire/", hand="inspire", hand_usd="hands/inspire.usda")
+    assert [s.key for s in shards] == ["inspire/00000", "inspire/00001"] and [s.size for s in shards] == [8, 4]
+    assert shards[0].outputs == ("verify/inspire/o0.npz", "verify/inspire/o1.npz")
+    assert set(shards[0].inputs) == {"grasps/inspire/o0.npz", "objects/o0.usda", "grasps/inspire/o1.npz", "objects/o1.usda",
+                                     "hands/inspire.usda"}
+
+
+def test_region_samples_are_the_geometry_modules_samples(bar):
+    """Verify's faster farthest-point step picks what ``geometry`` picks, so the samples (and results) are the same."""
+    from cordex_warp.geometry import farthest_point_sampling, surface_samples
+    from cordex_warp.objects import generate_object
+    from cordex_warp.verify import SET_AVOID, SET_FUNCTIONAL, _farthest_points, _region_samples
+
+    rng = np.random.default_rng(0)
+    for pts in (rng.normal(size=(500, 3)), rng.integers(0, 3, size=(300, 3)).astype(float)):  # ties too
+        np.testing.assert_array_equal(_farthest_points(pts, 64, 3), farthest_point_sampling(pts, 64, 3))
+    for a in (box_asset("x", HALF, 500.0, functional=[1, 0, 0], avoid=[-1, 0, 0]), generate_object("drill", 0, 0)):
+        pos, sets = _region_samples(a, 256, 5)
+        for k, mask in ((SET_FUNCTIONAL, a.region_mask("functional")), (SET_AVOID, a.region_mask("avoid")), (2, None)):
+            want, _, _ = surface_samples(a.vertices, a.faces, 256, 5 + k, oversample=4, face_mask=mask)
+            np.testing.assert_array_equal(pos[sets == k], want)

@@ -1,0 +1,109 @@
+"""Per-world object queries of the verification stage: worlds that each hold one of several objects.
+
+The same closest-approach and inside-depth queries as :func:`cordex_warp.kernels.proximity.region_proximity`
+and :func:`cordex_warp.kernels.proximity.hand_in_object_depth` (the same arithmetic, so one object
+in every world gives the same bits), with the object of each world looked up: ``world_object[w]``
+indexes the objects' sample ranges (``sample_start``: object ``o``'s samples are
+``sample_start[o]:sample_start[o + 1]`` of the concatenated sample arrays) and their meshes
+(``mesh_ids``). Only the verification stage uses these. All poses are Newton body transforms
+(``wp.transform``: position, quaternion xyzw).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .losses import signed_distance
+from .proximity import BIG, CORE_POINTS, primitive_core_point, primitive_signed_distance
+
+
+@wp.kernel
+def _world_region_proximity(
+    # Model:
+    geom_body: wp.array(dtype=wp.int32),  # body index within a world
+    geom_kind: wp.array(dtype=wp.int32),
+    geom_pose: wp.array(dtype=wp.transform),  # in the body frame
+    geom_size: wp.array(dtype=wp.vec3),
+    geom_group: wp.array(dtype=wp.int32),  # finger group of the geom, -1 for none
+    num_groups: int,  # finger groups; group num_groups is the whole hand
+    sample_pos: wp.array(dtype=wp.vec3),  # object frame, every object's samples one after the other
+    sample_set: wp.array(dtype=wp.int32),  # which sample set each sample belongs to
+    sample_start: wp.array(dtype=wp.int32),  # (objects + 1,) first sample of each object
+    world_object: wp.array(dtype=wp.int32),  # (world,) the object of each world
+    bodies_per_world: int,
+    object_body: int,  # body index of the object within a world
+    # Data in:
+    body_q: wp.array(dtype=wp.transform),
+    # Data out:
+    dist: wp.array3d(dtype=float),  # (world, set, group + 1), initialised to BIG
+):
+    w, j = wp.tid()
+    o = world_object[w]
+    s = sample_start[o] + j
+    if s >= sample_start[o + 1]:
+        return
+    base = w * bodies_per_world
+    x = wp.transform_point(body_q[base + object_body], sample_pos[s])
+    k = sample_set[s]
+    for g in range(geom_body.shape[0]):
+        X = wp.transform_multiply(body_q[base + geom_body[g]], geom_pose[g])
+        d = primitive_signed_distance(geom_kind[g], geom_size[g], wp.transform_point(wp.transform_inverse(X), x))
+        wp.atomic_min(dist, w, k, num_groups, d)
+        if geom_group[g] >= 0:
+            wp.atomic_min(dist, w, k, geom_group[g], d)
+
+
+def world_region_proximity(geoms: dict, samples: dict, world_object, bodies_per_world: int, object_body: int, body_q,
+                           num_sets: int):
+    """(world, set, group) closest signed distance between hand groups and the sample sets of each
+    world's object (min over samples, so the order of the atomics does not matter: the same on
+    every device).
+
+    ``geoms``: dict of device arrays body/kind/pose/size/group and ``num_groups``; ``samples``:
+    dict of device arrays pos/set/start and ``max_count`` (the most samples of one object);
+    ``world_object``: (world,) int32 device array. The last group index is the whole hand."""
+    dev = body_q.device
+    num_worlds = world_object.shape[0]
+    dist = wp.full((num_worlds, num_sets, geoms["num_groups"] + 1), BIG, dtype=float, device=dev)
+    wp.launch(_world_region_proximity, dim=(num_worlds, samples["max_count"]),
+              inputs=[geoms["body"], geoms["kind"], geoms["pose"], geoms["size"], geoms["group"], geoms["num_groups"],
+                      samples["pos"], samples["set"], samples["start"], world_object, bodies_per_world, object_body, body_q],
+              outputs=[dist], device=dev)
+    return dist
+
+
+@wp.kernel
+def _world_hand_in_object_depth(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),  # (objects,) each object's mesh (object frame, winding-number support)
+    world_object: wp.array(dtype=wp.int32),  # (world,) the object of each world
+    geom_body: wp.array(dtype=wp.int32),  # body index within a world
+    geom_kind: wp.array(dtype=wp.int32),
+    geom_pose: wp.array(dtype=wp.transform),  # in the body frame
+    geom_size: wp.array(dtype=wp.vec3),
+    bodies_per_world: int,
+    object_body: int,
+    # Data in:
+    body_q: wp.array(dtype=wp.transform),
+    # Data out:
+    depth: wp.array(dtype=float),  # (world,), initialised to 0
+):
+    w, g, k = wp.tid()
+    base = w * bodies_per_world
+    p, r = primitive_core_point(geom_kind[g], geom_size[g], k)
+    x = wp.transform_point(wp.transform_multiply(body_q[base + geom_body[g]], geom_pose[g]), p)
+    xo = wp.transform_point(wp.transform_inverse(body_q[base + object_body]), x)
+    d = signed_distance(mesh_ids[world_object[w]], xo)  # negative inside
+    wp.atomic_max(depth, w, r - d)
+
+
+def world_hand_in_object_depth(mesh_ids, world_object, geoms: dict, bodies_per_world: int, object_body: int, body_q):
+    """(world,) deepest point of the hand's primitives inside each world's object (0 if none), as
+    :func:`cordex_warp.kernels.proximity.hand_in_object_depth` for one object."""
+    dev = body_q.device
+    num_worlds = world_object.shape[0]
+    depth = wp.zeros(num_worlds, dtype=float, device=dev)
+    wp.launch(_world_hand_in_object_depth, dim=(num_worlds, geoms["body"].shape[0], CORE_POINTS),
+              inputs=[mesh_ids, world_object, geoms["body"], geoms["kind"], geoms["pose"], geoms["size"], bodies_per_world,
+                      object_body, body_q], outputs=[depth], device=dev)
+    return depth
