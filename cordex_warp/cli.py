@@ -584,6 +584,7 @@ def transfer_cmd(demo, objects, out, sets, device, restart, executor, address, w
              f"{s['objects_per_s']} objects/s, matcher {s['matcher']})"]
     for o in s["objects"]:
         miss = f"; missing {', '.join(o['missing'])}" if o.get("missing") else ""
+        miss += f"; single-point candidates (no cluster) for {', '.join(o['unclustered'])}" if o.get("unclustered") else ""
         lines.append(f"  {o['id']}: " + ", ".join(f"{f} {n}" for f, n in o["fingers"].items()) + miss)
     _emit(as_json, s, "\n".join(lines))
 

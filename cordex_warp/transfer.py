@@ -12,11 +12,14 @@ For every new object (the paper's "Correspondence-Based Grasp Transfer"):
    of those within ``radius_px``) and back-projected with the render's depth and camera;
 5. the back-projected points of each finger are clustered in 3D (DBSCAN); the ``clusters``
    largest clusters are its candidates, each weighted by the mean match confidence of its
-   members, snapped to the surface with the surface normal.
+   members, snapped to the surface with the surface normal. A finger whose points agree nowhere
+   (every point noise, even at twice ``eps``: a contact seen in few frames) keeps its most
+   confident single points as candidates and is listed under ``meta.unclustered``: weak evidence
+   the adaptation can still use, rather than no target on that finger.
 
 The result is a :class:`~cordex_warp.contacts.ContactSet` (``source: "transfer"``) that
-``cordex adapt`` takes unchanged; a finger that gets no cluster is listed under
-``meta.missing`` (adapt refuses such a set unless told to go on without the finger).
+``cordex adapt`` takes unchanged; a finger that gets no back-projected point at all is listed
+under ``meta.missing`` (adapt refuses such a set unless told to go on without the finger).
 
 Matchers: ``flow`` (default, OpenCV): the demo frame's object is aligned to the render's by the
 similarity that maps one silhouette's moments onto the other's (both 180-degree choices tried),
@@ -34,7 +37,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar, Protocol
 
 import numpy as np
@@ -361,6 +364,7 @@ class TransferResult:
     confidence: dict  # finger -> (M,)
     missing: list
     seconds: dict
+    unclustered: list = field(default_factory=list)  # fingers whose candidates are single points
 
 
 def _render_sphere(asset, cfg: TransferConfig, device):
@@ -403,11 +407,25 @@ def _project(p, k, cam):
     return np.array([pc[0] / pc[2] * k[0] + k[2], pc[1] / pc[2] * k[1] + k[3]])
 
 
+def cluster_points(P: np.ndarray, C: np.ndarray, cfg: TransferConfig) -> tuple[list[np.ndarray], bool]:
+    """A finger's candidates from its back-projected points ``P`` (M, 3) with confidences ``C`` (M,):
+    the member indices of the ``clusters`` largest DBSCAN clusters (ties: the first found), at
+    ``eps`` and, if no cluster forms, at twice ``eps`` (a contact seen in few frames has few points);
+    if still none forms, the most confident single points (the second value is then True)."""
+    from sklearn.cluster import DBSCAN
+
+    for eps in (cfg.eps, 2 * cfg.eps):
+        labels = DBSCAN(eps=eps, min_samples=min(cfg.min_samples, len(P))).fit(P).labels_
+        ids, counts = np.unique(labels[labels >= 0], return_counts=True)
+        if len(ids):
+            return [np.nonzero(labels == i)[0] for i in ids[np.lexsort((ids, -counts))][:cfg.clusters]], False
+    return [np.array([i]) for i in np.argsort(-np.asarray(C), kind="stable")[:cfg.clusters]], True
+
+
 def transfer_to_object(demo, ingested, asset, cfg: TransferConfig | None = None, device=None, matcher: Matcher | None = None,
                        object_path: str | None = None) -> TransferResult:
     """Contacts of an ingested demo on ``asset`` (its own frame), see the module docstring."""
     import trimesh
-    from sklearn.cluster import DBSCAN
 
     from .contacts import ContactSet
     from .warp_setup import init_warp
@@ -443,38 +461,32 @@ def transfer_to_object(demo, ingested, asset, cfg: TransferConfig | None = None,
                     conf[f].append(c[1])
     t_match = time.perf_counter() - t1
     mesh = trimesh.Trimesh(asset.vertices, asset.faces, process=False)
-    fingers, missing = {}, []
+    fingers, missing, unclustered = {}, [], []
     for f in ingested.contacts:
         P = np.array(pts[f]).reshape(-1, 3)
         C = np.array(conf[f])
         if len(P) == 0:
             missing.append(f)
             continue
-        for eps in (cfg.eps, 2 * cfg.eps):  # a contact seen in few frames has few points: a wider neighbourhood next
-            labels = DBSCAN(eps=eps, min_samples=min(cfg.min_samples, len(P))).fit(P).labels_
-            ids, counts = np.unique(labels[labels >= 0], return_counts=True)
-            if len(ids):
-                break
-        if len(ids) == 0:  # every point is noise: none agrees with another
-            missing.append(f)
-            continue
-        order = ids[np.lexsort((ids, -counts))][:cfg.clusters]
-        centres = np.array([P[labels == i].mean(0) for i in order])
+        groups, single = cluster_points(P, C, cfg)
+        if single:
+            unclustered.append(f)
+        centres = np.array([P[g].mean(0) for g in groups])
         on, _, tri = trimesh.proximity.closest_point(mesh, centres)
         nrm = mesh.face_normals[tri]
         fingers[f] = {"position": on, "normal": nrm / np.linalg.norm(nrm, axis=1, keepdims=True),
-                      "confidence": np.array([max(float(C[labels == i].mean()), 1e-3) for i in order]),
-                      "members": [int((labels == i).sum()) for i in order]}
+                      "confidence": np.array([max(float(C[g].mean()), 1e-3) for g in groups]),
+                      "members": [len(g) for g in groups]}
     if not fingers:
         raise CordexError(f"object '{asset.name}'", "no fingertip of the demo found a correspondence on it")
     cs = ContactSet(asset.name, {f: {k: c[k] for k in ("position", "normal", "confidence")} for f, c in fingers.items()},
                     object_path, "transfer",
                     {"matcher": matcher.name, "demo": os.path.abspath(demo.folder), "k": cfg.clusters, "missing": missing,
-                     "members": {f: c["members"] for f, c in fingers.items()}})
+                     "unclustered": unclustered, "members": {f: c["members"] for f, c in fingers.items()}})
     return TransferResult(cs.validate(f"object '{asset.name}'", asset), {f: np.array(p).reshape(-1, 3) for f, p in pts.items()},
                           {f: np.array(c) for f, c in conf.items()}, missing,
                           {"render_s": round(t_render, 3), "match_s": round(t_match, 3),
-                           "total_s": round(time.perf_counter() - t0, 3)})
+                           "total_s": round(time.perf_counter() - t0, 3)}, unclustered)
 
 
 __all__ = ["TransferConfig", "MatcherKind", "Matcher", "Matches", "FlowMatcher", "SiftMatcher", "LoftrMatcher", "load_matcher",
@@ -509,7 +521,7 @@ def transfer_shard(ctx, shard, settings) -> dict:
     res.contacts.meta["demo"] = os.path.relpath(folder, os.path.dirname(out))
     res.contacts.save(out)
     return {"object": asset.name, "fingers": {f: len(c["confidence"]) for f, c in res.contacts.fingers.items()},
-            "missing": res.missing, **res.seconds}
+            "missing": res.missing, "unclustered": res.unclustered, **res.seconds}
 
 
 def transfer_job(cfg: TransferConfig, demo_of, objects: list[dict], out_of, root: str = ".") -> "StageJob":  # noqa: F821

@@ -214,3 +214,25 @@ def test_transfer_cli_is_resumable_and_adapt_takes_its_contacts(drill_demo, tmp_
     assert "designated finger(s) index" in r.stderr and "--allow-missing" in r.stderr and not os.path.exists(tmp_path / "g2.npz")
     cordex("adapt", "--hand", "inspire", "--object", obj, "--contacts", tmp_path / "gap.json", "--num", 2, "--iterations", 5,
            "--samples", 128, "--device", device, "--out", tmp_path / "g2.npz", "--allow-missing")
+
+
+def test_cluster_points_largest_clusters_first_else_the_most_confident_single_points():
+    from cordex_warp.transfer import TransferConfig, cluster_points
+
+    rng = np.random.default_rng(5)
+    cfg = TransferConfig()
+    big = rng.normal(scale=0.001, size=(6, 3))  # a tight cluster of 6 points
+    small = rng.normal(scale=0.001, size=(3, 3)) + [0.05, 0, 0]  # 3 points 5 cm away
+    lone = np.array([[0.0, 0.1, 0.0]])  # noise
+    P = np.concatenate([small, lone, big])
+    C = np.linspace(0.1, 1.0, len(P))
+    groups, single = cluster_points(P, C, cfg)
+    assert not single and [sorted(g.tolist()) for g in groups] == [list(range(4, 10)), [0, 1, 2]]
+    # two points that agree with nothing, even at twice eps (the case of a contact seen in two frames)
+    P2 = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.03]])
+    groups, single = cluster_points(P2, np.array([0.2, 0.7]), cfg)
+    assert single and [g.tolist() for g in groups] == [[1], [0]]
+    # twice eps joins points that eps alone leaves apart
+    P3 = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.012]])
+    groups, single = cluster_points(P3, np.array([0.5, 0.5]), cfg)
+    assert not single and [sorted(g.tolist()) for g in groups] == [[0, 1]]
