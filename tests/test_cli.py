@@ -116,6 +116,33 @@ def test_main_job_on_builtin_default(tmp_path):
     assert {k for k, v in redo["stages"].items() if v["ran"]} == {"adapt", "verify", "scenes"}
 
 
+def test_the_readme_main_job_runs_at_its_defaults(tmp_path):
+    """The README's first command, exactly as written there (its own options and defaults), in a
+    fresh process: the contract with a new user. (A reduced run, as above, missed a stop at adapt
+    that only the default objects hit.)"""
+    import re
+    import shlex
+
+    with open(os.path.join(os.path.dirname(__file__), "..", "README.md")) as f:
+        readme = f.read()
+    m = re.search(r"\.venv/bin/cordex (run [^\n`]*)", readme)
+    assert m, "the README's main command (.venv/bin/cordex run ...) is not there"
+    args = shlex.split(m.group(1))
+    assert args[:3] == ["run", "--out", "cordex_out"], args
+    out = tmp_path / "cordex_out"
+    r = subprocess.run([sys.executable, "-m", "cordex_warp.cli", *args[:2], str(out), *args[3:], "--json"], capture_output=True,
+                       text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads(r.stdout)
+    assert s["objects"]["written"] == 18 and {h["name"] for h in s["hands"]} == {"shadow", "inspire"}
+    for a in s["adapt"]:
+        assert a["grasps"] == 72 and a["verify"]["grasps"] == 72 and a["scenes"] == 18 and os.path.exists(a["view"])
+    assert s["render"]["views"] > 0
+    st = json.loads(subprocess.run([sys.executable, "-m", "cordex_warp.cli", "status", str(out), "--json"], capture_output=True,
+                                   text=True, check=True).stdout)
+    assert all(x["status"] == "done" and x["shards_done"] == x["shards_total"] for x in st["stages"])
+
+
 def test_console_script_entry_point():
     r = subprocess.run([sys.executable, "-m", "cordex_warp.cli", "hands", "show", "shadow", "--json"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
