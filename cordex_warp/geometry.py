@@ -17,16 +17,35 @@ from .errors import CordexError
 
 
 def farthest_point_sampling(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
-    """Indices of ``n`` farthest-point samples of ``points`` (greedy, starting at ``start``)."""
+    """Indices of ``n`` farthest-point samples of ``points`` (greedy, starting at ``start``).
+
+    Distances in float64 as ``sqrt((dx dx + dy dy) + dz dz)`` (what ``np.linalg.norm`` of a row of
+    three sums), on the coordinates as three contiguous arrays with preallocated buffers: about six
+    times faster than a norm along the short axis, with the same picks (tests/test_verify.py)."""
     points = np.asarray(points, np.float64)
     if n >= len(points):
         return np.arange(len(points))
+    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
+    a, b = np.empty_like(x), np.empty_like(x)
+
+    def dist(j, out):
+        np.subtract(x, x[j], out=a)
+        np.multiply(a, a, out=a)
+        np.subtract(y, y[j], out=b)
+        np.multiply(b, b, out=b)
+        np.add(a, b, out=a)
+        np.subtract(z, z[j], out=b)
+        np.multiply(b, b, out=b)
+        np.add(a, b, out=a)
+        return np.sqrt(a, out=out)
+
     idx = np.empty(n, np.int64)
     idx[0] = start
-    d = np.linalg.norm(points - points[start], axis=1)
+    d = dist(start, np.empty_like(x))
+    e = np.empty_like(x)
     for i in range(1, n):
         idx[i] = int(np.argmax(d))
-        d = np.minimum(d, np.linalg.norm(points - points[idx[i]], axis=1))
+        np.minimum(d, dist(idx[i], e), out=d)
     return idx
 
 

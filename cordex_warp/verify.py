@@ -69,7 +69,7 @@ import warp as wp
 
 from .config import Choice, setting, to_dict, validate
 from .errors import CordexError
-from .geometry import object_mesh
+from .geometry import object_mesh, surface_samples
 from .npz_io import atomic_savez, load_npz_with_meta
 
 # 2: per-grasp ``ejected`` (version 1 files get it derived from their displacements on loading)
@@ -244,58 +244,6 @@ def _finger_links(hand) -> list[set]:
     return out
 
 
-def _farthest_points(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
-    """The picks of :func:`cordex_warp.geometry.farthest_point_sampling`, index for index (the same
-    float64 distances, ``sqrt((dx dx + dy dy) + dz dz)`` as ``np.linalg.norm`` sums a row of three),
-    about six times faster: the coordinates as three contiguous arrays, no reduction along a short
-    axis. ``tests/test_verify.py`` holds the two to the same picks."""
-    points = np.asarray(points, np.float64)
-    if n >= len(points):
-        return np.arange(len(points))
-    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
-    a, b = np.empty_like(x), np.empty_like(x)
-
-    def dist(j, out):
-        np.subtract(x, x[j], out=a)
-        np.multiply(a, a, out=a)
-        np.subtract(y, y[j], out=b)
-        np.multiply(b, b, out=b)
-        np.add(a, b, out=a)
-        np.subtract(z, z[j], out=b)
-        np.multiply(b, b, out=b)
-        np.add(a, b, out=a)
-        return np.sqrt(a, out=out)
-
-    idx = np.empty(n, np.int64)
-    idx[0] = start
-    d = dist(start, np.empty_like(x))
-    e = np.empty_like(x)
-    for i in range(1, n):
-        idx[i] = int(np.argmax(d))
-        np.minimum(d, dist(idx[i], e), out=d)
-    return idx
-
-
-def _surface_points(vertices, faces, n: int, seed: int, oversample: int, face_mask) -> np.ndarray:
-    """The points of :func:`cordex_warp.geometry.surface_samples` (the same random draws and picks,
-    bit for bit), with :func:`_farthest_points` for its farthest-point step."""
-    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
-    tri = v[f]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area = 0.5 * np.linalg.norm(cross, axis=1)
-    if face_mask is not None:
-        area = area * np.asarray(face_mask, bool)
-    if area.sum() <= 0:
-        raise CordexError("surface sampling", "no surface area to sample")
-    rng = np.random.default_rng(seed)
-    m = max(n * oversample, n)
-    fi = rng.choice(len(f), size=m, p=area / area.sum())
-    r1, r2 = rng.random(m), rng.random(m)
-    s = np.sqrt(r1)
-    pts = tri[fi, 0] * (1 - s)[:, None] + tri[fi, 1] * (s * (1 - r2))[:, None] + tri[fi, 2] * (s * r2)[:, None]
-    return pts[_farthest_points(pts, n)]
-
-
 def _region_samples(asset, n: int, seed: int):
     """Object-frame surface samples of the functional region, the avoidance region and the whole surface."""
     pos, sets = [], []
@@ -303,7 +251,7 @@ def _region_samples(asset, n: int, seed: int):
                     (SET_SURFACE, None)):
         if mask is not None and not mask.any():
             continue
-        p = _surface_points(asset.vertices, asset.faces, n, seed + k, 4, mask)
+        p = surface_samples(asset.vertices, asset.faces, n, seed + k, oversample=4, face_mask=mask)[0]
         pos.append(p)
         sets.append(np.full(len(p), k, np.int32))
     return np.concatenate(pos), np.concatenate(sets)

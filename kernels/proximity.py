@@ -1,10 +1,8 @@
-"""Hand-to-region proximity and push forces for the verification stage.
+"""Primitive distances, push forces for the verification stage, and finger closing for adaptation.
 
-Kernels over (world, sample): the closest approach of groups of hand collision primitives (one
-group per finger, and the whole hand) to sets of object surface samples (functional region,
-avoidance region, whole surface), with exact signed distances to capsules, boxes, spheres and
-cylinders. The verification stage reads these to decide functionality, avoidance contact and
-penetration; and, for the adaptation stage, the clearance to an object mesh of what each
+Exact signed distances to capsules, boxes, spheres and cylinders and the primitives' core points
+(the per-world region and inside-depth queries built on them are in :mod:`.verify_worlds`); the
+verification stage's push forces; and, for the adaptation stage, the clearance to an object mesh of what each
 actuator moves and a closing step that advances every actuator whose links do not yet touch. All poses are Newton body
 transforms (``wp.transform``: position, quaternion xyzw).
 """
@@ -13,7 +11,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .losses import GEOM_BOX, GEOM_CAPSULE, GEOM_CYLINDER, GEOM_SPHERE, signed_distance
+from .losses import GEOM_BOX, GEOM_CAPSULE, GEOM_CYLINDER, GEOM_SPHERE
 
 BIG = 1.0e6
 
@@ -42,51 +40,6 @@ def primitive_signed_distance(kind: int, size: wp.vec3, x: wp.vec3):
         outside3 = wp.vec3(wp.max(e[0], 0.0), wp.max(e[1], 0.0), wp.max(e[2], 0.0))
         d = wp.length(outside3) + wp.min(wp.max(e[0], wp.max(e[1], e[2])), 0.0)
     return d
-
-
-@wp.kernel
-def _region_proximity(
-    # Model:
-    geom_body: wp.array(dtype=wp.int32),  # body index within a world
-    geom_kind: wp.array(dtype=wp.int32),
-    geom_pose: wp.array(dtype=wp.transform),  # in the body frame
-    geom_size: wp.array(dtype=wp.vec3),
-    geom_group: wp.array(dtype=wp.int32),  # finger group of the geom, -1 for none
-    num_groups: int,  # finger groups; group num_groups is the whole hand
-    sample_pos: wp.array(dtype=wp.vec3),  # object frame
-    sample_set: wp.array(dtype=wp.int32),  # which sample set each sample belongs to
-    bodies_per_world: int,
-    object_body: int,  # body index of the object within a world
-    # Data in:
-    body_q: wp.array(dtype=wp.transform),
-    # Data out:
-    dist: wp.array3d(dtype=float),  # (world, set, group + 1), initialised to BIG
-):
-    w, s = wp.tid()
-    base = w * bodies_per_world
-    x = wp.transform_point(body_q[base + object_body], sample_pos[s])
-    k = sample_set[s]
-    for g in range(geom_body.shape[0]):
-        X = wp.transform_multiply(body_q[base + geom_body[g]], geom_pose[g])
-        d = primitive_signed_distance(geom_kind[g], geom_size[g], wp.transform_point(wp.transform_inverse(X), x))
-        wp.atomic_min(dist, w, k, num_groups, d)
-        if geom_group[g] >= 0:
-            wp.atomic_min(dist, w, k, geom_group[g], d)
-
-
-def region_proximity(geoms, samples, bodies_per_world: int, object_body: int, body_q, num_worlds: int, num_sets: int):
-    """(world, set, group) closest signed distance between hand groups and object sample sets.
-
-    ``geoms``: dict of device arrays body/kind/pose/size/group and ``num_groups``; ``samples``:
-    dict of device arrays pos/set. The last group index is the whole hand.
-    """
-    dev = body_q.device
-    dist = wp.full((num_worlds, num_sets, geoms["num_groups"] + 1), BIG, dtype=float, device=dev)
-    wp.launch(_region_proximity, dim=(num_worlds, samples["pos"].shape[0]),
-              inputs=[geoms["body"], geoms["kind"], geoms["pose"], geoms["size"], geoms["group"], geoms["num_groups"],
-                      samples["pos"], samples["set"], bodies_per_world, object_body, body_q],
-              outputs=[dist], device=dev)
-    return dist
 
 
 @wp.kernel
@@ -243,40 +196,3 @@ def advance_fingers(tables: dict, dist, min_step: float, gap: float, q, backed, 
     (grasp, actuator), carry this between steps."""
     wp.launch(_advance_fingers, dim=q.shape, inputs=[tables["close_direction"], tables["lever"], tables["lower"], tables["upper"],
               float(min_step), float(gap), dist], outputs=[q, backed, backed_from, frozen], device=q.device)
-
-
-# ----------------------------------------------------------------------------------- hand inside the object (verify)
-@wp.kernel
-def _hand_in_object_depth(
-    # Model:
-    mesh: wp.uint64,  # the object's mesh (object frame, built with winding-number support)
-    geom_body: wp.array(dtype=wp.int32),  # body index within a world
-    geom_kind: wp.array(dtype=wp.int32),
-    geom_pose: wp.array(dtype=wp.transform),  # in the body frame
-    geom_size: wp.array(dtype=wp.vec3),
-    bodies_per_world: int,
-    object_body: int,
-    # Data in:
-    body_q: wp.array(dtype=wp.transform),
-    # Data out:
-    depth: wp.array(dtype=float),  # (world,), initialised to 0
-):
-    w, g, k = wp.tid()
-    base = w * bodies_per_world
-    p, r = primitive_core_point(geom_kind[g], geom_size[g], k)
-    x = wp.transform_point(wp.transform_multiply(body_q[base + geom_body[g]], geom_pose[g]), p)
-    xo = wp.transform_point(wp.transform_inverse(body_q[base + object_body]), x)
-    d = signed_distance(mesh, xo)  # negative inside
-    wp.atomic_max(depth, w, r - d)
-
-
-def hand_in_object_depth(mesh_id, geoms: dict, bodies_per_world: int, object_body: int, body_q, num_worlds: int):
-    """(world,) deepest point of the hand's primitives inside the object (0 if none): over each
-    primitive's core points (:func:`primitive_core_point`), its radius minus the winding-number
-    signed distance of the core point to the object mesh."""
-    dev = body_q.device
-    depth = wp.zeros(num_worlds, dtype=float, device=dev)
-    wp.launch(_hand_in_object_depth, dim=(num_worlds, geoms["body"].shape[0], CORE_POINTS),
-              inputs=[wp.uint64(mesh_id), geoms["body"], geoms["kind"], geoms["pose"], geoms["size"], bodies_per_world,
-                      object_body, body_q], outputs=[depth], device=dev)
-    return depth

@@ -1,8 +1,9 @@
 """Per-world object queries of the verification stage: worlds that each hold one of several objects.
 
-The same closest-approach and inside-depth queries as :func:`cordex_warp.kernels.proximity.region_proximity`
-and :func:`cordex_warp.kernels.proximity.hand_in_object_depth` (the same arithmetic, so one object
-in every world gives the same bits), with the object of each world looked up: ``world_object[w]``
+The closest approach of groups of hand collision primitives (one group per finger, and the whole
+hand) to sets of object surface samples (functional region, avoidance region, whole surface), and
+the deepest point of the hand inside the object, with the object of each world looked up (one
+object in every world gives the same bits as the single-object queries these replaced): ``world_object[w]``
 indexes the objects' sample ranges (``sample_start``: object ``o``'s samples are
 ``sample_start[o]:sample_start[o + 1]`` of the concatenated sample arrays) and their meshes
 (``mesh_ids``). Only the verification stage uses these. All poses are Newton body transforms
@@ -98,8 +99,9 @@ def _world_hand_in_object_depth(
 
 
 def world_hand_in_object_depth(mesh_ids, world_object, geoms: dict, bodies_per_world: int, object_body: int, body_q):
-    """(world,) deepest point of the hand's primitives inside each world's object (0 if none), as
-    :func:`cordex_warp.kernels.proximity.hand_in_object_depth` for one object."""
+    """(world,) deepest point of the hand's primitives inside each world's object (0 if none):
+    over each primitive's core points (:func:`.proximity.primitive_core_point`), its radius minus the
+    winding-number signed distance of the core point to the world's object mesh."""
     dev = body_q.device
     num_worlds = world_object.shape[0]
     depth = wp.zeros(num_worlds, dtype=float, device=dev)

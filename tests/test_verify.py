@@ -624,14 +624,23 @@ def test_verify_shards_pack_whole_objects_into_batches():
 
 
 def test_region_samples_are_the_geometry_modules_samples(bar):
-    """Verify's faster farthest-point step picks what ``geometry`` picks, so the samples (and results) are the same."""
+    """The fast farthest-point step picks what the plain greedy loop over ``np.linalg.norm`` picks
+    (ties too), and verify's region samples are ``geometry.surface_samples``'s."""
     from cordex_warp.geometry import farthest_point_sampling, surface_samples
     from cordex_warp.objects import generate_object
-    from cordex_warp.verify import SET_AVOID, SET_FUNCTIONAL, _farthest_points, _region_samples
+    from cordex_warp.verify import SET_AVOID, SET_FUNCTIONAL, _region_samples
+
+    def plain(points, n, start):
+        idx = [start]
+        d = np.linalg.norm(points - points[start], axis=1)
+        for _ in range(1, n):
+            idx.append(int(np.argmax(d)))
+            d = np.minimum(d, np.linalg.norm(points - points[idx[-1]], axis=1))
+        return np.array(idx)
 
     rng = np.random.default_rng(0)
     for pts in (rng.normal(size=(500, 3)), rng.integers(0, 3, size=(300, 3)).astype(float)):  # ties too
-        np.testing.assert_array_equal(_farthest_points(pts, 64, 3), farthest_point_sampling(pts, 64, 3))
+        np.testing.assert_array_equal(farthest_point_sampling(pts, 64, 3), plain(pts, 64, 3))
     for a in (box_asset("x", HALF, 500.0, functional=[1, 0, 0], avoid=[-1, 0, 0]), generate_object("drill", 0, 0)):
         pos, sets = _region_samples(a, 256, 5)
         for k, mask in ((SET_FUNCTIONAL, a.region_mask("functional")), (SET_AVOID, a.region_mask("avoid")), (2, None)):
