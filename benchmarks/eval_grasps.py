@@ -57,8 +57,8 @@ def contacts_for(a, args, folder: str):
     return transfer_to_object(Demo.load(demo), IngestedDemo.load(demo), a, cfg, args.device).contacts
 
 
-def evaluate(hand_name: str, category: str, args, folder: str, obj_path: str | None = None) -> dict:
-    """One row: ``category``'s default generated object, or the object file ``obj_path`` (an import)."""
+def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None = None) -> dict:
+    """One row: ``category``'s default generated object, or ``obj``: (object file, its asset), an import."""
     from cordex_warp.adapt import AdaptConfig, Adapter, grasp_checks
     from cordex_warp.hands import export_hand, load_hand
     from cordex_warp.objects import generate_object
@@ -70,10 +70,8 @@ def evaluate(hand_name: str, category: str, args, folder: str, obj_path: str | N
     hand_usd = os.path.join(folder, f"{hand_name}.usda")
     if not os.path.exists(hand_usd):
         export_hand(h, "usd", hand_usd)
-    if obj_path:
-        from cordex_warp.scenes.object_usd import read_object_usd
-
-        a, obj_usd = read_object_usd(obj_path), obj_path
+    if obj:
+        obj_usd, a = obj
     else:
         a = generate_object(category, 0, 0)
         obj_usd = os.path.join(folder, f"{a.name}.usda")
@@ -143,13 +141,14 @@ def main():
 
         jobs = []
         for p in args.objects.split(","):
-            cat = read_object_usd(p).category
-            jobs += [(cat, p)] + ([(cat, None)] if args.compare_default and (cat, None) not in jobs else [])
+            a = read_object_usd(p)
+            cat = a.category
+            jobs += [(cat, (p, a))] + ([(cat, None)] if args.compare_default and (cat, None) not in jobs else [])
     rows = []
     with tempfile.TemporaryDirectory() as folder:
         for hn in args.hands.split(","):
-            for cat, path in jobs:
-                rows.append(evaluate(hn, cat, args, folder, path))
+            for cat, obj in jobs:
+                rows.append(evaluate(hn, cat, args, folder, obj))
                 print(json.dumps(rows[-1]), flush=True)
     cols = ["ok", "stable", "success", "opened_success", "away_success", "success_pen2", "opened_success_pen2"]
     cols += ["reference_stable", "both_stable", "agree"] if args.reference_substeps else []

@@ -645,7 +645,6 @@ class Verifier(MixedVerifier):
         self.asset = asset
         self.object_mass = float(self.world_mass[0])
         self.has_set = self.object_has_set[0]
-        self._mesh = self._meshes[0]
 
 
 def failure_array(failure) -> np.ndarray:

@@ -74,20 +74,7 @@ def closing_grasp(h):
 
 
 def bar_asset(functional="all", avoid=None, fingers=("thumb", "index")):
-    m = trimesh.creation.box(2 * HALF)
-    n = np.asarray(m.face_normals)
-
-    def faces(spec):
-        if isinstance(spec, str):
-            return np.arange(len(m.faces))
-        return np.nonzero(n @ np.asarray(spec, float) > 0.9)[0]
-
-    regions = {"functional_grip": faces(functional)}
-    if avoid is not None:
-        regions["avoid_part"] = faces(avoid)
-    a = ObjectAsset("bar", "test", np.asarray(m.vertices), np.asarray(m.faces), np.full((len(m.faces), 3), 0.6),
-                    regions, [np.asarray(m.vertices)], fingers)
-    return a.compute_mass_properties(500.0)
+    return box_asset("bar", HALF, 500.0, functional, avoid, fingers)
 
 
 @pytest.fixture(scope="module")
