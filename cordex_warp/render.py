@@ -128,12 +128,13 @@ def sphere_views(asset_index: int, radius: float, n: int, width=256, height=256,
 
 
 def cube_views(asset_indices, n: int, rng: np.random.Generator, width=256, height=256, fov_y_deg=45.0,
-               distance=(0.6, 1.2)) -> ViewBatch:
+               distance=(0.6, 1.2), objects=None) -> ViewBatch:
     """The paper's training set-up: per view an object at a random pose inside a 1 m cube
-    (centred at the origin), seen from a random camera at ``distance`` looking at the object."""
+    (centred at the origin), seen from a random camera at ``distance`` (metres, range) looking at
+    the object. The object of each view is drawn from ``asset_indices``, or is ``objects[i]``."""
     poses, eyes, objs = [], [], []
-    for _ in range(n):
-        o = int(rng.choice(asset_indices))
+    for i in range(n):
+        o = int(rng.choice(asset_indices)) if objects is None else int(objects[i])
         q = rng.normal(size=4)
         pos = rng.uniform(-0.4, 0.4, 3)
         poses.append(np.concatenate([pos, q / np.linalg.norm(q)]))
@@ -262,27 +263,36 @@ class Renderer:
         wp.launch(_backproject, dim=d.shape, inputs=[out["_cam_pose"], out["_intrinsics"], d], outputs=[pc, pw], device=self.device)
         return pc, pw
 
+    def sample_pixels(self, out: dict, count: int, seed: int = 0, min_mask: int = 1, method: str = "random",
+                      points=None) -> wp.array:
+        """Flat pixel indices (V, count) int32 (``y * W + x``) of ``count`` valid pixels per view
+        (depth > 0, mask >= ``min_mask``), chosen on the device as :meth:`sample_points` does (-1
+        where ``random`` found none); ``fps`` measures distances between ``points`` (V, H, W) vec3
+        (the camera-frame back-projection when not given)."""
+        from .kernels.raycast import farthest_pixels
+
+        if method not in ("random", "fps"):
+            raise CordexError(f"sampling method '{method}'", "choose random or fps")
+        V = out["depth"].shape[0]
+        idx = wp.zeros((V, count), dtype=wp.int32, device=self.device)
+        wp.launch(_sample_valid, dim=(V, count if method == "random" else 1),
+                  inputs=[int(seed), 256, out["depth"], out["mask"], int(min_mask)], outputs=[idx], device=self.device)
+        if method == "fps":
+            src = self.backproject(out)[0] if points is None else points
+            start = wp.clone(idx)
+            farthest_pixels(src, out["depth"], out["mask"], min_mask, start, count, idx)
+        return idx
+
     def sample_points(self, out: dict, count: int, seed: int = 0, min_mask: int = 1, frame: str = "camera",
                       method: str = "random") -> np.ndarray:
         """``count`` valid pixels per view chosen on device, as points (V, count, 3): ``random``
         (rejection sampling; NaN where a view has fewer valid pixels than tries found) or ``fps``
         (farthest-point sampling from a random valid pixel; a view with fewer valid pixels than
         ``count`` repeats points, one without any gets NaN)."""
-        from .kernels.raycast import farthest_pixels
-
-        if method not in ("random", "fps"):
-            raise CordexError(f"sampling method '{method}'", "choose random or fps")
         pc, pw = self.backproject(out)
-        V = out["depth"].shape[0]
-        idx = wp.zeros((V, count), dtype=wp.int32, device=self.device)
-        wp.launch(_sample_valid, dim=(V, count if method == "random" else 1),
-                  inputs=[int(seed), 256, out["depth"], out["mask"], int(min_mask)], outputs=[idx], device=self.device)
         src = pc if frame == "camera" else pw
-        if method == "fps":
-            start = wp.clone(idx)
-            farthest_pixels(src, out["depth"], out["mask"], min_mask, start, count, idx)
-        i = idx.numpy()
-        pts = src.numpy().reshape(V, -1, 3)
+        i = self.sample_pixels(out, count, seed, min_mask, method, points=src).numpy()
+        pts = src.numpy().reshape(len(i), -1, 3)
         res = np.take_along_axis(pts, np.maximum(i, 0)[..., None], axis=1)
         res[i < 0] = np.nan
         return res
