@@ -265,10 +265,13 @@ def settings_cmd(section, as_json):
     from .config import settable
     from .pipeline import SECTIONS
 
-    if section is not None and section not in SECTIONS:
-        raise CordexError(f"section '{section}'", f"unknown (sections: {', '.join(SECTIONS)})")
+    sections = dict(SECTIONS)
+    if section is None or section in LEARNER_SECTIONS:
+        sections.update(_learner_sections())  # the learner's (imports torch)
+    if section is not None and section not in sections:
+        raise CordexError(f"section '{section}'", f"unknown (sections: {', '.join(list(SECTIONS) + list(LEARNER_SECTIONS))})")
     data = {name: [{"key": k, "default": d, "help": h} for k, h, d in settable(cls)]
-            for name, cls in SECTIONS.items() if section in (None, name)}
+            for name, cls in sections.items() if section in (None, name)}
     lines = []
     for name, rows in data.items():
         lines.append(f"{name}:")
@@ -827,6 +830,160 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
             time.sleep(1)
     except KeyboardInterrupt:
         pass
+
+
+# ----------------------------------------------------------------------------------- train, predict
+LEARNER_SECTIONS = ("train", "samples", "model", "loss")
+
+
+def _learner_sections() -> dict:
+    from .training.losses import LossWeights
+    from .training.model import PredictorConfig
+    from .training.samples import SampleConfig
+    from .training.settings import TrainConfig
+
+    return {"train": TrainConfig, "samples": SampleConfig, "model": PredictorConfig, "loss": LossWeights}
+
+
+def _train_options(fn):
+    from .config import click_options
+    from .training.settings import TrainConfig
+
+    return click_options(TrainConfig)(fn)
+
+
+@main.command("train")
+@click.option("--run", "run_dir", required=True, help="Run directory whose verified grasps and objects train the predictor.")
+@click.option("--hand", required=True, help="Hand whose grasps to predict (a built-in name).")
+@click.option("--category", "categories", multiple=True, help="Train on these categories only (repeatable; default: all).")
+@click.option("--out", required=True, help="Training folder: last.pt (resume), best.pt, log.csv, loss.png, train.json.")
+@_train_options
+@click.option("--set", "sets", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Settings of train, samples, model and loss, e.g. --set model.dim=128 --set samples.source=render.")
+@device_option
+@restart_option
+@json_option
+def train_cmd(run_dir, hand, categories, out, sets, device, restart, as_json, **opts):
+    """Train the grasp predictor on a run's verified grasps (resumes in --out after a kill)."""
+    from .config import build, parse_sets, values_of
+    from .training.train import train
+
+    parsed = parse_sets(sets)
+    secs = _learner_sections()
+    other = sorted(set(parsed) - set(secs))
+    if other:
+        raise CordexError(f"--set {other[0]}.…", f"this command takes settings of {', '.join(LEARNER_SECTIONS)}")
+    values, labels = values_of(opts, secs["train"])
+    cfg = build(secs["train"], values, parsed.get("train"), labels)
+    sample_cfg = build(secs["samples"], None, parsed.get("samples"))
+    loss_cfg = build(secs["loss"], None, parsed.get("loss"))
+    if os.path.isfile(out):
+        raise CordexError(f"--out {out}", "is a file; a training writes a folder")
+    with _quiet_stdout():
+        s = train(run_dir, hand, out, cfg, sample_cfg, parsed.get("model"), loss_cfg, list(categories), device=device,
+                  restart=restart, progress=None if as_json else _tqdm_steps)
+    val = s["val"]
+    lines = [f"trained {s['hand']} predictor to step {s['step']}/{s['steps']} ({s['steps_this_run']} this run) in {out}: "
+             f"loss {s['loss']:.4g}, D error {s['d_err_mm']:.2f} mm; {s['samples_per_s']} samples/s on {s['device']}"
+             if s["loss"] is not None else f"{out}: already at step {s['step']}/{s['steps']}",
+             f"  {s['train_objects']} training objects, {s['val_objects']} validation objects, {s['parameters']:,} parameters"]
+    if val:
+        lines.append(f"  validation: loss {val['total']:.4g}, D error {val['d_err_mm']:.2f} mm")
+    _emit(as_json, s, "\n".join(lines))
+
+
+def _tqdm_steps(**kw):
+    from tqdm import tqdm
+
+    return tqdm(file=sys.stderr, dynamic_ncols=True, **kw)
+
+
+@main.command("predict")
+@click.option("--checkpoint", required=True, help="A training's best.pt (or last.pt).")
+@click.option("--observation", default=None, help="Observation file (.npz: depth, rgb, mask, intrinsics; see `cordex predict --help`).")
+@click.option("--object", "object_path", default=None, help="Object USD: render the observation of it (with --pose, --camera), "
+              "or the object an --observation shows (then the file needs cam_pose and object_pose).")
+@click.option("--pose", default="0,0,0,1,0,0,0", show_default=True, help="World pose of the rendered object: x,y,z[,qw,qx,qy,qz].")
+@click.option("--camera", default=None, help="Camera position x,y,z looking at the object (default: 0.5 m away along (1,-1,1)).")
+@click.option("--width", default=256, show_default=True, type=click.IntRange(16, 4096), help="Rendered image width, pixels.")
+@click.option("--height", default=256, show_default=True, type=click.IntRange(16, 4096), help="Rendered image height, pixels.")
+@click.option("--noise", default="stereo", show_default=True, type=click.Choice(["none", "stereo", "tof"]), help="Depth noise of the rendered view.")
+@click.option("--save-observation", default=None, help="Also write the rendered observation here (.npz).")
+@click.option("--num", default=8, show_default=True, type=click.IntRange(1, 100000), help="Grasps to predict (one CVAE sample each).")
+@click.option("--out", required=True, help="Grasp set (.npz): on the object when it is known, else in the camera frame.")
+@click.option("--hand", default=None, help="Refuse a checkpoint of another hand.")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(0), help="Seed of the point picks and latent samples.")
+@device_option
+@json_option
+def predict_cmd(checkpoint, observation, object_path, pose, camera, width, height, noise, save_observation, num, out, hand, seed,
+                device, as_json):
+    """Predict K grasps from one RGB-D observation (a file, or rendered from --object) and recover them."""
+    from .training.predict import Predictor, parse_pose, read_observation, render_observation, write_observation, write_predicted_grasps
+
+    if observation is None and object_path is None:
+        raise CordexError("predict", "give --observation OBS.npz, or --object OBJ to render one")
+    check_output(out, "file", (".npz",), inputs=tuple(p for p in (checkpoint, observation, object_path) if p))
+    if save_observation:
+        check_output(save_observation, "file", (".npz",), inputs=(out,))
+    predictor = Predictor(checkpoint, device=device, hand=hand)
+    if observation is not None:
+        obs = read_observation(observation)
+    else:
+        cam = parse_pose(camera, "--camera")[:3] if camera else None
+        obs = render_observation(object_path, parse_pose(pose), cam, width, height, 45.0, noise, seed, device)
+        if save_observation:
+            write_observation(save_observation, obs)
+    res = predictor(obs, num, seed)
+    gs, frame = write_predicted_grasps(out, predictor, res, obs, object_path)
+    s = {"out": out, "grasps": len(gs), "hand": predictor.hand.name, "frame": frame, "checkpoint_step": predictor.step,
+         "residual_mm": float(np.median(res["residual_mm"])), "fit_mm": float(np.median(res["fit_mm"])),
+         "seconds": round(res["seconds"], 4), "seconds_model": round(res["seconds_model"], 4),
+         "seconds_recovery": round(res["seconds_recovery"], 4), "device": str(predictor.device)}
+    where = f"on {os.path.basename(gs.meta['objects'][0]['path'])}" if frame == "object" else "in the camera frame (no object)"
+    _emit(as_json, s, f"predicted {s['grasps']} {s['hand']} grasps {where} into {out} in {s['seconds']:.3f} s on {s['device']} "
+                      f"(model {s['seconds_model']:.3f} s, recovery {s['seconds_recovery']:.3f} s); median IK residual "
+                      f"{s['residual_mm']:.2f} mm")
+
+
+def _eval_options(fn):
+    from .config import click_options
+    from .training.evaluate import EvalConfig
+
+    return click_options(EvalConfig)(fn)
+
+
+@main.command("eval")
+@click.option("--run", "run_dir", required=True, help="Run directory whose held-out objects are evaluated.")
+@click.option("--hand", required=True, help="Hand (built-in name); every checkpoint must be of it.")
+@click.option("--checkpoint", "checkpoints", multiple=True, help="A trained predictor (repeatable: the full model, ablations, the D(R,O) baseline).")
+@click.option("--no-engine", is_flag=True, help="Leave out the data engine's row (the run's own adapted grasps).")
+@click.option("--out", required=True, help="Folder: table.md, table.csv, chart.png, eval.json, grasps_*.npz, verify_*.npz.")
+@_eval_options
+@click.option("--set", "sets", multiple=True, metavar="SECTION.KEY=VALUE", help="Settings of eval and verify.")
+@device_option
+@json_option
+def eval_cmd(run_dir, hand, checkpoints, no_engine, out, sets, device, as_json, **opts):
+    """Table I on a run's test split: success per category of each predictor and of the data engine."""
+    from .config import build, parse_sets, values_of
+    from .training.evaluate import EvalConfig, evaluate
+    from .verify import VerifyConfig
+
+    parsed = parse_sets(sets)
+    other = sorted(set(parsed) - {"eval", "verify"})
+    if other:
+        raise CordexError(f"--set {other[0]}.…", "this command takes settings of eval and verify")
+    values, labels = values_of(opts, EvalConfig)
+    cfg = build(EvalConfig, values, parsed.get("eval"), labels)
+    vcfg = build(VerifyConfig, None, parsed.get("verify"))
+    with _quiet_stdout():
+        s = evaluate(run_dir, hand, list(checkpoints), out, cfg, device=device, progress=_progress(as_json), verify_cfg=vcfg,
+                     engine=not no_engine)
+    lines = [f"{hand} on the {s['split']} split of {run_dir} ({len(s['objects'])} objects): success (all categories)"]
+    for label, per in s["rows"].items():
+        a = per["all"]
+        lines.append(f"  {label:16s} {a['success']}/{a['n']} ({100 * a['success'] / max(a['n'], 1):.1f} %)")
+    lines.append(f"  tables in {out}/table.md, table.csv, chart.png")
+    _emit(as_json, s, "\n".join(lines))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -173,6 +173,9 @@ class GraspSet:
         """A grasp set, checked: joint count against its hand's actuated joints, finite poses and
         joints, unit-norm-able quaternions, object indices in range."""
         meta, arrays = load_npz_with_meta(path, ARRAYS, FORMAT, VERSION, "grasp set")
+        if meta.get("frame") == "camera":
+            raise CordexError(path, "holds grasps in the camera frame of an observation, with no object (`cordex predict` without "
+                                    "the object): predict with --object OBJ to verify, view or export them")
         n = len(arrays["root_pos"])
         for k in ARRAYS:
             if np.ndim(arrays[k]) == 0 or len(arrays[k]) != n:

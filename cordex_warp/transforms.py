@@ -91,6 +91,18 @@ def mat_to_quat(m: np.ndarray) -> np.ndarray:
     return quat_normalize(out).reshape(shape + (4,))
 
 
+def pose_mul(pa, qa, pb, qb) -> tuple[np.ndarray, np.ndarray]:
+    """The composition a * b of poses (positions (..., 3), (w, x, y, z) quaternions (..., 4)):
+    b's frame expressed in the frame a is expressed in."""
+    return np.asarray(pa, np.float64) + quat_rotate(qa, pb), quat_normalize(quat_mul(qa, qb))
+
+
+def pose_inv(p, q) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse of poses (positions (..., 3), (w, x, y, z) quaternions (..., 4))."""
+    qi = quat_conj(quat_normalize(q))
+    return -quat_rotate(qi, p), qi
+
+
 def axis_angle_quat(axis, angle) -> np.ndarray:
     """(w, x, y, z) quaternion of a rotation by ``angle`` (radians) about ``axis``."""
     axis = np.asarray(axis, dtype=np.float64)

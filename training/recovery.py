@@ -563,9 +563,11 @@ class GraspRecovery:
     >>> out = rec(object_points, D)          # D: (B, len(rec.cloud), M)
     """
 
-    def __init__(self, hand, cfg: RecoveryConfig | None = None, device="cpu", dtype=torch.float64):
+    def __init__(self, hand, cfg: RecoveryConfig | None = None, device="cpu", dtype=torch.float64, cloud: HandCloud | None = None):
         self.hand, self.cfg = hand, cfg or RecoveryConfig()
-        self.cloud = hand_cloud(hand, self.cfg)
+        if cloud is not None and cloud.hand != hand.name:
+            raise CordexError("hand cloud", f"is of hand '{cloud.hand}', not '{hand.name}'")
+        self.cloud = cloud if cloud is not None else hand_cloud(hand, self.cfg)  # a trained model's cloud, or one sampled now
         self.fk = TorchHandFK(hand, device=device, dtype=dtype)
 
     def __call__(self, object_points, D, q_init=None) -> dict:
