@@ -832,6 +832,38 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
         pass
 
 
+# ----------------------------------------------------------------------------------- snapshot
+def _snapshot_options(fn):
+    from .config import click_options
+    from .snapshot import SnapshotConfig
+
+    return click_options(SnapshotConfig)(fn)
+
+
+@main.command("snapshot")
+@click.argument("grasps", nargs=-1, required=True)
+@click.option("--results", multiple=True, help="Verification results of each grasp set, in order (colours the hand by verdict).")
+@click.option("--index", "indices", multiple=True, type=int, help="Grasp indices across the sets in order (repeatable; default: "
+              "the first or best --max-grasps).")
+@click.option("--out", required=True, help="Contact sheet (.png).")
+@_snapshot_options
+@set_option
+@device_option
+@json_option
+def snapshot_cmd(grasps, results, indices, out, sets, device, as_json, **opts):
+    """Pictures of grasps rendered headlessly (hand on object, coloured by the verdict) as one PNG contact sheet."""
+    from .snapshot import SnapshotConfig, write_contact_sheet
+
+    cfg = _config(SnapshotConfig, opts, sets)
+    if results and len(results) != len(grasps):
+        raise CordexError("--results", f"give one results file per grasp set ({len(grasps)}), or none")
+    with _quiet_stdout():
+        s = write_contact_sheet(list(grasps), out, list(results) or None, list(indices) or None, config=cfg, device=device)
+    verdicts = ", ".join(f"{n} {k}" for k, n in s["verdicts"].items())
+    _emit(as_json, s, f"wrote {out}: {s['grasps']} grasps x {s['views']} views, {s['width']}x{s['height']} "
+                      f"({s['bytes'] // 1024} KB); {verdicts} ({s['seconds']:.1f} s)")
+
+
 # ----------------------------------------------------------------------------------- train, predict
 LEARNER_SECTIONS = ("train", "samples", "model", "loss")
 
@@ -853,7 +885,9 @@ def _train_options(fn):
 
 
 @main.command("train")
-@click.option("--run", "run_dir", required=True, help="Run directory whose verified grasps and objects train the predictor.")
+@click.option("--run", "--run-dir", "run_dir", required=True,
+              help="Run directory whose verified grasps and objects train the predictor (--run-dir under torchrun, whose own "
+                   "options take --run).")
 @click.option("--hand", required=True, help="Hand whose grasps to predict (a built-in name).")
 @click.option("--category", "categories", multiple=True, help="Train on these categories only (repeatable; default: all).")
 @click.option("--out", required=True, help="Training folder: last.pt (resume), best.pt, log.csv, loss.png, train.json.")
@@ -882,6 +916,8 @@ def train_cmd(run_dir, hand, categories, out, sets, device, restart, as_json, **
     with _quiet_stdout():
         s = train(run_dir, hand, out, cfg, sample_cfg, parsed.get("model"), loss_cfg, list(categories), device=device,
                   restart=restart, progress=None if as_json else _tqdm_steps)
+    if int(os.environ.get("RANK", 0)) != 0:
+        return  # under torchrun, rank 0 speaks for all
     val = s["val"]
     lines = [f"trained {s['hand']} predictor to step {s['step']}/{s['steps']} ({s['steps_this_run']} this run) in {out}: "
              f"loss {s['loss']:.4g}, D error {s['d_err_mm']:.2f} mm; {s['samples_per_s']} samples/s on {s['device']}"

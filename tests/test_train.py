@@ -296,3 +296,17 @@ def test_eval_tables_a_checkpoint_beside_the_data_engine(run, trained, tmp_path,
     assert open(os.path.join(out, "chart.png"), "rb").read(4) == b"\x89PNG"
     refused(cordex("eval", "--run", run, "--hand", "shadow", "--checkpoint", os.path.join(trained, "best.pt"), "--out",
                    str(tmp_path / "e2"), check=False), "shadow")
+
+
+def test_torchrun_trains_one_model_over_several_processes(run, tmp_path):
+    import json
+
+    out = str(tmp_path / "ddp")
+    torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
+    r = subprocess.run([torchrun, "--nproc_per_node", "2", "--master_port", "29533", "-m", "cordex_warp.cli", "train", "--run-dir", run,
+                        "--hand", "inspire", "--out", out, "--steps", "2", *TINY, "--device", "cpu", "--json"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads(r.stdout)  # one summary: rank 0's
+    assert s["world_size"] == 2 and s["step"] == 2
+    assert json.load(open(os.path.join(out, "train.json")))["world_size"] == 2

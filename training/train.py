@@ -350,6 +350,9 @@ def train(run: str, hand_name: str, out: str, cfg: TrainConfig | None = None, sa
             shutil.copyfile(last, best)
         if rows:
             plot_losses(rows, os.path.join(out, "loss.png"), f"{hand.name} {cfg.preset.value} on {os.path.basename(os.path.abspath(run))}")
+    if world > 1:
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
     tr = [r for r in rows if r["split"] == "train"]
     return {"out": out, "hand": hand.name, "step": step, "steps": cfg.steps, "steps_this_run": done_here, "device": str(tdev),
             "world_size": world, "train_objects": len(train_src.objects), "val_objects": len(val_src.objects) if val_src else 0,
