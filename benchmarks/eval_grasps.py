@@ -57,6 +57,21 @@ def contacts_for(a, args, folder: str):
     return transfer_to_object(Demo.load(demo), IngestedDemo.load(demo), a, cfg, args.device).contacts
 
 
+def rotated(a, seed: int):
+    """``a`` turned by a random rotation (seeded) about its centre: vertices, collision pieces, mass properties."""
+    import copy
+
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.random(random_state=seed).as_matrix()
+    b = copy.copy(a)
+    b.name = f"{a.name}_rot{seed}"
+    b.vertices = a.vertices @ R.T
+    b.collision = [c @ R.T for c in a.collision]
+    b.compute_mass_properties(a.metadata.get("density", 500.0))
+    return b.validate()
+
+
 def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None = None) -> dict:
     """One row: ``category``'s default generated object, or ``obj``: (object file, its asset), an import."""
     from cordex_warp.adapt import AdaptConfig, Adapter, grasp_checks
@@ -73,13 +88,16 @@ def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None
     if obj:
         obj_usd, a = obj
     else:
-        a = generate_object(category, 0, 0)
+        a = generate_object(category, args.object_seed, args.object_index)
+        if args.rotate:
+            a = rotated(a, args.object_seed * 1000 + args.object_index)
         obj_usd = os.path.join(folder, f"{a.name}.usda")
         if not os.path.exists(obj_usd):
             write_object_usd(a, obj_usd)
     n = args.grasps
     r = Adapter(h, [a], [contacts_for(a, args, folder)], args.device,
-                AdaptConfig(iterations=args.iterations, seed=args.seed, allow_missing=True, **_oversample(args))).run(n)
+                AdaptConfig(iterations=args.iterations, seed=args.seed, allow_missing=True, **_oversample(args),
+                            **({"weights": json.loads(args.weights)} if args.weights else {}))).run(n)
     cd = np.nanmax(r["contact_distance"], axis=1)
     ok = grasp_checks(r)  # every designated finger within 2 mm, < 1 mm interpenetration, joints in limits
     v = Verifier(h, hand_usd, obj_usd, a, 3 * n, VerifyConfig(**({"substeps": args.substeps} if args.substeps else {})), args.device)
@@ -90,11 +108,14 @@ def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None
     res = v.run(np.concatenate([rp, rp, away]), np.concatenate([r["root_quat"]] * 3), np.concatenate([r["q"], q_open, r["q"]]))
     g, o, w = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
     pen = res["penetration"]
+    fail = [str(x) for x in res["failure"][g]]
     row = {"hand": hand_name, "category": category, "object": a.name, "grasps": n, "ok": float(ok.mean()),
            "contact_mm": float(np.nanmedian(cd) * 1000), "penetration_mm": float(np.median(r["penetration"]) * 1000),
            "stable": int(res["stable"][g].sum()), "functional": int(res["functional"][g].sum()),
            "avoid": int(res["avoid_contact"][g].sum()), "success": int(res["success"][g].sum()),
            "opened_success": int(res["success"][o].sum()), "away_success": int(res["success"][w].sum()),
+           "ejected": int(res["ejected"][g].sum()), "unstable_first_push": int(sum(f.startswith("unstable:+x") for f in fail)),
+           "failure": fail,
            # initial penetration (mm) of the grasps judged successful, adapted and opened, for choosing a limit
            "success_penetration_mm": np.round(pen[g][res["success"][g]] * 1000, 2).tolist(),
            "opened_success_penetration_mm": np.round(pen[o][res["success"][o]] * 1000, 2).tolist()}
@@ -124,6 +145,11 @@ def main():
     ap.add_argument("--iterations", type=int, default=300)
     ap.add_argument("--oversample", type=int, default=None, help="default: AdaptConfig's")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--weights", default=None, help='JSON energy weights over the defaults, e.g. \'{"fc": 30}\'')
+    ap.add_argument("--object-seed", type=int, default=0, help="generated objects: this seed's stream (0: the default objects)")
+    ap.add_argument("--object-index", default="0", help="comma-separated object indices of each category's stream")
+    ap.add_argument("--rotate", action="store_true", help="turn each generated object by a random rotation (seeded by its "
+                    "seed and index): held-out objects in random orientations")
     ap.add_argument("--substeps", type=int, default=0, help="substeps of the batched verification (0: the protocol's 2)")
     ap.add_argument("--reference-substeps", type=int, default=0, help="also run MuJoCo C with this many substeps (0: off)")
     ap.add_argument("--contacts", choices=["regions", "transfer", "transfer1"], default="regions",
@@ -135,7 +161,7 @@ def main():
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     args.device = init_warp(args.device)
-    jobs = [(cat, None) for cat in args.categories.split(",")]
+    jobs = [(cat, None, int(i)) for cat in args.categories.split(",") for i in args.object_index.split(",")]
     if args.objects:
         from cordex_warp.scenes.object_usd import read_object_usd
 
@@ -143,14 +169,15 @@ def main():
         for p in args.objects.split(","):
             a = read_object_usd(p)
             cat = a.category
-            jobs += [(cat, (p, a))] + ([(cat, None)] if args.compare_default and (cat, None) not in jobs else [])
+            jobs += [(cat, (p, a), 0)] + ([(cat, None, 0)] if args.compare_default and (cat, None, 0) not in jobs else [])
     rows = []
     with tempfile.TemporaryDirectory() as folder:
         for hn in args.hands.split(","):
-            for cat, obj in jobs:
+            for cat, obj, index in jobs:
+                args.object_index = index
                 rows.append(evaluate(hn, cat, args, folder, obj))
-                print(json.dumps(rows[-1]), flush=True)
-    cols = ["ok", "stable", "success", "opened_success", "away_success", "success_pen2", "opened_success_pen2"]
+                print(json.dumps({k: v for k, v in rows[-1].items() if k != "failure"}), flush=True)
+    cols = ["ok", "stable", "ejected", "success", "opened_success", "away_success", "success_pen2", "opened_success_pen2"]
     cols += ["reference_stable", "both_stable", "agree"] if args.reference_substeps else []
     print(f"\ncommit {git_commit()}, {args.grasps} grasps per category, {args.iterations} iterations, "
           f"oversample {args.oversample or 'default'}, contacts {args.contacts}")

@@ -27,7 +27,7 @@ from .errors import CordexError
 from .geometry import ObjectBatch
 from .grasps import ARRAYS as GRASP_ARRAYS
 from .hands.model import SEGMENTS
-from .kernels.fk import HandArrays, full_joint_q
+from .kernels.fk import HandArrays, forward_kinematics, full_joint_q
 from .kernels.losses import TERMS, EnergyData, EnergyModel, energy_and_gradient, energy_data, grasp_energy, grasp_metrics
 from .kernels.optimize import _accept, _resample, _step_q, _step_quat, _step_vec3, _tick
 from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_between, xyzw_to_wxyz
@@ -38,7 +38,7 @@ from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_betw
 # verification (benchmarks/NOTES_adapt.md). The prior stays the strongest term near its target.
 # aux 1500 / pen 6000 keep the palm out of a pinched 5 cm box (2 -> 12 of 16 Inspire grasps touch
 # without interpenetrating) but fewer grasps hold (Inspire 62 -> 50 of 216, Shadow 60 -> 36 of 192).
-DEFAULT_WEIGHTS = {"prior": 1.0e5, "stab": 1000.0, "aux": 3000.0, "joint": 10.0, "pen": 3000.0, "spen": 10.0}
+DEFAULT_WEIGHTS = {"prior": 1.0e5, "stab": 1000.0, "aux": 3000.0, "joint": 10.0, "pen": 3000.0, "spen": 10.0, "fc": 0.0, "pre": 0.0}
 DEFAULT_ALPHA = 2.0e-4  # m^2: a 90 degree normal mismatch costs as much as a 1.4 cm offset
 
 
@@ -75,8 +75,18 @@ class AdaptConfig:
     close_steps: int = setting(48, min=0, cli=False, help="at most this many closing steps")
     select_contact: float = setting(0.002, min=0, cli=False, help="metres: with oversample, a finger with a target touches within this")
     select_penetration: float = setting(0.001, min=0, cli=False, help="metres: with oversample, interpenetration below this passes")
+    pregrasp_fraction: float = setting(0.25, min=0, max=1, cli=False,
+                                       help="the pre-grasp (the pre term, the selection's check): the closing joints opened "
+                                            "this far towards the open pose (the verifier's start, verify.open_fraction)")
+    select_open_penetration: float | None = setting(0.001, min=0, cli=False,
+                                                    help="metres: with oversample, the pre-grasp's interpenetration must stay "
+                                                         "below this (none: not checked)")
     weights: dict = setting(factory=lambda: dict(DEFAULT_WEIGHTS), cli=False,
-                            help="energy term weights: prior, stab, aux, joint, pen, spen")
+                            help="energy term weights: prior, stab, aux, joint, pen, spen, fc, pre")
+    fc_palm: float = setting(1.0, min=0, cli=False, help="weight of the palm's centre among the contacts of the force-closure "
+                             "term (each finger counts 1)")
+    fc_length: float = setting(0.05, min=0, min_exclusive=True, cli=False,
+                               help="metres: length scale of the torques in the force-closure term")
     alpha: float = setting(DEFAULT_ALPHA, min=0, cli=False, help="m^2: weight of the normal mismatch in the contact prior")
     designated_weight: float = setting(1.0, min=0, min_exclusive=True, cli=False,
                                        help="the contact prior of each object's designated fingers counts this many times "
@@ -161,7 +171,8 @@ class Adapter:
             for f in a.designated_fingers:
                 if f in hand.fingers:
                     self.cand_weight[o, hand.fingers.index(f)] = self.cfg.designated_weight
-        self.model = EnergyModel.build(hand, self.hand_arrays, self.objects, pos, nrm, self.weights, self.cfg.alpha, self.cand_weight)
+        self.model = EnergyModel.build(hand, self.hand_arrays, self.objects, pos, nrm, self.weights, self.cfg.alpha, self.cand_weight,
+                                       self.cfg.fc_palm, self.cfg.fc_length, self.cfg.pregrasp_fraction)
         dev = self.device
         self.obj_cdf = wp.array(cdf.astype(np.float32), dtype=float, device=dev)
         self.obj_count = wp.array(count, dtype=wp.int32, device=dev)
@@ -262,7 +273,8 @@ class Adapter:
 
         With ``oversample`` k > 1, k x ``per_object`` grasps are optimised in the same launch and
         ``per_object`` are kept for each object: first those that pass :func:`grasp_checks` (every
-        finger with a target touching, no interpenetration, joints in limits), then by final energy.
+        finger with a target touching, no interpenetration, joints in limits), then those whose
+        pre-grasp (:meth:`pregrasp_penetration`) stays clear of the object, then by final energy.
         The energy alone is a poor judge of that: a grasp with a finger resting off its target can
         have lower energy than one pressing on it. Costs k times the optimisation."""
         cfg = self.cfg
@@ -272,7 +284,10 @@ class Adapter:
         if k > 1:
             res = self._optimise(per_object * k, capture)
             failed = ~grasp_checks(res, cfg.select_contact, cfg.select_penetration)
-            keep = np.concatenate([o_idx[np.lexsort((res["energy"][o_idx], failed[o_idx]))[:per_object]]
+            # then, among those, a pre-grasp inside the object (it throws the object when the hand opens)
+            open_bad = np.zeros(len(failed), bool) if cfg.select_open_penetration is None else \
+                ~(res["open_penetration"] < cfg.select_open_penetration)
+            keep = np.concatenate([o_idx[np.lexsort((res["energy"][o_idx], open_bad[o_idx], failed[o_idx]))[:per_object]]
                                    for o_idx in (np.nonzero(res["object_index"] == o)[0] for o in range(len(self.assets)))])
             return {key: v[keep] for key, v in res.items()}
         return self._optimise(per_object, capture)
@@ -336,7 +351,26 @@ class Adapter:
         full_joint_q(m.hand, d.fk)
         wp.synchronize_device(dev)
         self.timings["optimise_s"] = time.perf_counter() - t_opt  # iterations, closing, final energy
-        return self._results(d, obj, e0, accepted.numpy())
+        out = self._results(d, obj, e0, accepted.numpy())
+        out["open_penetration"] = self.pregrasp_penetration(out)
+        return out
+
+    def pregrasp_penetration(self, res: dict, fraction: float | None = None) -> np.ndarray:
+        """(N,) metres: the interpenetration (both ways) of each grasp of ``res`` with its closing joints
+        opened ``fraction`` (default ``pregrasp_fraction``) of the way towards the open pose, where
+        the verifier starts closing from (``verify.open_fraction``): a finger whose back enters the
+        object as it opens throws the object at the start of the simulation."""
+        h = self.hand
+        f = self.cfg.pregrasp_fraction if fraction is None else fraction
+        q = res["q"]
+        closing = (h.close_direction != 0).astype(np.float64)
+        q_open = h.open_pose[None] * closing + q * (1.0 - closing)
+        qs = np.clip(q + f * (q_open - q), h.lower, h.upper)
+        d = energy_data(self.model, res["object_index"], res["root_pos"], res["root_quat"], qs, res["hand_point"],
+                        np.maximum(res["object_candidate"], -1), requires_grad=False)
+        forward_kinematics(self.model.hand, d.fk)
+        met = grasp_metrics(self.model, d, self.cand_start, self.cand_idx)
+        return met["penetration"].numpy().astype(np.float64)
 
     def _closing_tables(self) -> dict:
         """Which actuators move each geom (its link or an ancestor driven by them), the closing
@@ -364,7 +398,6 @@ class Adapter:
         them clear); a grasp needs them touching. Leaves ``d.fk.q`` updated; the caller's
         :func:`grasp_energy` recomputes the link poses.
         """
-        from .kernels.fk import forward_kinematics
         from .kernels.proximity import actuator_clearance, advance_fingers
 
         cfg = self.cfg
@@ -403,6 +436,7 @@ class Adapter:
             "terms": d.terms.numpy().astype(np.float64), "energy": d.total.numpy().astype(np.float64),
             "energy_initial": e0.astype(np.float64), "contact_distance": contact, "target_distance": target,
             "surface_distance": surface, "penetration": pen, "accepted_steps": accepted.astype(np.int32),
+            "finger_contact": touch,  # (N, F) every finger's closest contact candidate to the surface, targets or not
             "joint_violation": np.maximum(np.maximum(q - h.upper, h.lower - q), 0).max(1),
         }
 

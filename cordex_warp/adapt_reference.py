@@ -13,7 +13,7 @@ import math
 import numpy as np
 import torch
 
-from .kernels.losses import GEOM_CAPSULE, GEOM_CYLINDER, GEOM_KINDS, GEOM_SPHERE, TERMS
+from .kernels.losses import GEOM_CAPSULE, GEOM_CYLINDER, GEOM_KINDS, GEOM_SPHERE, TERMS, palm_point
 from .training.kinematics import quat_wxyz_to_matrix
 
 
@@ -140,7 +140,8 @@ class TorchEnergy:
     """The grasp energy in torch. Build from the same host data as the Warp EnergyModel."""
 
     def __init__(self, hand, vertices, faces, samples, cand_pos, cand_normal, weights: dict, alpha: float,
-                 device="cpu", dtype=torch.float64, cand_weight=None):
+                 device="cpu", dtype=torch.float64, cand_weight=None, palm_weight: float = 1.0, fc_length: float = 0.05,
+                 pre_fraction: float = 0.25):
         self.hand, self.device, self.dtype = hand, torch.device(device), dtype
         self.fk = TorchFK(hand, self.device, dtype)
         self.meshes = [TorchMesh(v, f, self.device, dtype) for v, f in zip(vertices, faces)]
@@ -150,6 +151,10 @@ class TorchEnergy:
         self.cand_weight = t(np.ones(np.shape(cand_pos)[:2]) if cand_weight is None else cand_weight)  # (O, F)
         self.weights = t([weights[k] for k in TERMS])
         self.alpha = alpha
+        self.palm_point, self.palm_weight, self.fc_length = palm_point(hand), float(palm_weight), float(fc_length)
+        self.pre_fraction, self.use_pre = float(pre_fraction), float(weights.get("pre", 0.0)) > 0.0
+        self.open_pose = t(hand.open_pose)
+        self.close_mask = t((hand.close_direction != 0).astype(np.float64))
         g = hand.geoms
         self.geom_link = torch.as_tensor([x.link for x in g], dtype=torch.long, device=self.device)
         self.geom_kind = torch.tensor([GEOM_KINDS[x.kind] for x in g], device=self.device)
@@ -189,7 +194,34 @@ class TorchEnergy:
         aux = self._per_object(grasp_object, aux_pts, TorchMesh.distance).mean(1) if aux_pts.shape[1] else torch.zeros_like(stab)
         joint = (torch.relu(q - torch.as_tensor(self.hand.upper, dtype=self.dtype, device=self.device))
                  + torch.relu(torch.as_tensor(self.hand.lower, dtype=self.dtype, device=self.device) - q)).sum(1)
-        # object samples inside the hand primitives
+        pen = self._pen(LR, LP, x, grasp_object)
+        if len(self.pairs):
+            d = (x[:, self.pairs[:, 0]] - x[:, self.pairs[:, 1]])
+            spen = torch.relu(self.radius[self.pairs[:, 0]] + self.radius[self.pairs[:, 1]] - torch.sqrt((d ** 2).sum(-1) + 1e-12)).sum(1)
+        else:
+            spen = torch.zeros_like(stab)
+        pre = torch.zeros_like(stab)
+        if self.use_pre:  # the pre-grasp: the closing joints opened pre_fraction of the way towards the open pose
+            lo = torch.as_tensor(self.hand.lower, dtype=self.dtype, device=self.device)
+            hi = torch.as_tensor(self.hand.upper, dtype=self.dtype, device=self.device)
+            # clamp as Warp's (the gradient passes at the limits; torch.maximum would halve it at a tie)
+            q_pre = torch.clamp(q + self.pre_fraction * self.close_mask * (self.open_pose - q), lo, hi)
+            PR, PP = self.fk.links_world(root_pos, root_quat, q_pre)
+            pre = self._pen(PR, PP, self.fk.points(PR, PP)[0], grasp_object)
+        # force closure: unit forces along the inward normals of the fingers' points and the palm's centre
+        cx = torch.cat([h, x[:, self.palm_point][:, None]], 1)  # (N, F + 1, 3)
+        cn = torch.cat([nh, -self.palm_weight * nrm[:, self.palm_point][:, None]], 1)  # weighted
+        cw = torch.ones(cx.shape[1], dtype=self.dtype, device=self.device)
+        cw[-1] = self.palm_weight
+        c = (cw[None, :, None] * cx).sum(1) / cw.sum()
+        force = cn.sum(1)
+        torque = torch.cross(cx - c[:, None], cn, dim=-1).sum(1)
+        fc = (force ** 2).sum(-1) + (torque ** 2).sum(-1) / self.fc_length ** 2
+        return torch.stack([prior, stab, aux, joint, pen, spen, fc, pre], dim=1)
+
+    def _pen(self, LR, LP, x, grasp_object):
+        """(N,) the penetration term of hands with link poses (LR, LP) and points x: object samples inside
+        the hand primitives plus the keypoint spheres inside the object."""
         GR, GP = LR[:, self.geom_link], LP[:, self.geom_link]  # (N, G, 3, 3), (N, G, 3)
         R = GR @ self.geom_R
         p = (GR @ self.geom_p[..., None])[..., 0] + GP
@@ -208,12 +240,7 @@ class TorchEnergy:
         if sph_pts.shape[1]:
             sd = self._per_object(grasp_object, sph_pts, TorchMesh.signed_distance)
             pen = pen + torch.relu(self.radius[self.sl["sphere"]] - sd).sum(1)
-        if len(self.pairs):
-            d = (x[:, self.pairs[:, 0]] - x[:, self.pairs[:, 1]])
-            spen = torch.relu(self.radius[self.pairs[:, 0]] + self.radius[self.pairs[:, 1]] - torch.sqrt((d ** 2).sum(-1) + 1e-12)).sum(1)
-        else:
-            spen = torch.zeros_like(stab)
-        return torch.stack([prior, stab, aux, joint, pen, spen], dim=1)
+        return pen
 
     def total(self, terms):
         return terms @ self.weights

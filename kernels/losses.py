@@ -17,7 +17,16 @@ All terms are per grasp, written into ``terms[n, t]`` (see ``TERMS``) and differ
   detached copies without adjoint (the samples' hit masks; for the spheres a pseudo-normal
   closest-point query, then the winding number only for those not clearly outside), so the
   backward pass touches only penetrating pairs;
-* ``spen``   sum over sphere pairs of ``max(0, r_i + r_j - |p_i - p_j|)``.
+* ``spen``   sum over sphere pairs of ``max(0, r_i + r_j - |p_i - p_j|)``;
+* ``fc``     a force-closure residual in the spirit of DexGraspNet's ``E_fc``: unit forces along the
+  inward normals ``n_i`` of the contacts (every finger's resolved hand point, and the palm's centre
+  point with weight ``w_palm``), ``|sum_i w_i n_i|^2 + |sum_i w_i (x_i - c) x n_i|^2 / L^2`` (``c``
+  the weighted centroid of the contacts, ``L`` a length scale): zero when the fingers and the palm
+  push against each other in balance, large when they all press from one side;
+* ``pre``    the ``pen`` term of the pre-grasp: the same hand with its closing joints opened a fraction
+  (``pre_fraction``) of the way towards the open pose, where the verifier starts closing from: a
+  finger whose back enters the object as it opens throws the object at the start of the simulation.
+  Skipped (zero) when its weight is zero.
 
 The total is ``sum_t weight_t * terms[n, t]``. The plain reference is
 :mod:`cordex_warp.adapt_reference` (torch).
@@ -32,8 +41,8 @@ import warp as wp
 
 from .fk import FKData, HandArrays, forward_kinematics
 
-TERMS = ("prior", "stab", "aux", "joint", "pen", "spen")
-T_PRIOR, T_STAB, T_AUX, T_JOINT, T_PEN, T_SPEN = range(6)
+TERMS = ("prior", "stab", "aux", "joint", "pen", "spen", "fc", "pre")
+T_PRIOR, T_STAB, T_AUX, T_JOINT, T_PEN, T_SPEN, T_FC, T_PRE = range(8)
 GEOM_CAPSULE, GEOM_BOX, GEOM_SPHERE, GEOM_CYLINDER = 0, 1, 2, 3
 GEOM_KINDS = {"capsule": GEOM_CAPSULE, "box": GEOM_BOX, "sphere": GEOM_SPHERE, "cylinder": GEOM_CYLINDER}
 MAX_QUERY = 1.0e3  # metres: closest-point queries always find the surface
@@ -191,6 +200,7 @@ def _object_in_hand_terms(
     link_pose: wp.array2d(dtype=wp.transform),
     link_pose_detached: wp.array2d(dtype=wp.transform),
     hits: wp.array2d(dtype=wp.int32),
+    term: int,
     # Data out:
     terms: wp.array2d(dtype=float),
 ):
@@ -208,7 +218,7 @@ def _object_in_hand_terms(
                 inside = geom_point_depth(link_pose_detached[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x) > 0.0
             if inside:
                 depth = geom_point_depth(link_pose[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x)
-                wp.atomic_add(terms, n, T_PEN, depth)
+                wp.atomic_add(terms, n, term, depth)
 
 
 @wp.kernel
@@ -253,6 +263,7 @@ def _hand_in_object_terms(
     grasp_object: wp.array(dtype=wp.int32),
     point_pos: wp.array2d(dtype=wp.vec3),
     sphere_sign: wp.array2d(dtype=float),
+    term: int,
     # Data out:
     terms: wp.array2d(dtype=float),
 ):
@@ -264,7 +275,7 @@ def _hand_in_object_terms(
         p = sphere_start + i
         depth = point_radius[p] - sign * surface_distance(mesh_ids[grasp_object[n]], point_pos[n, p])
         if depth > 0.0:
-            wp.atomic_add(terms, n, T_PEN, depth)
+            wp.atomic_add(terms, n, term, depth)
 
 
 @wp.kernel
@@ -288,6 +299,90 @@ def _self_penetration_terms(
         v = r - wp.sqrt(wp.dot(diff, diff) + 1.0e-12)
         if v > 0.0:
             wp.atomic_add(terms, n, T_SPEN, v)
+
+
+@wp.func
+def _fc_contact(n: int, i: int, num_fingers: int, palm_point: int, palm_weight: float, hand_sel: wp.array2d(dtype=wp.int32),
+                point_pos: wp.array2d(dtype=wp.vec3), point_normal: wp.array2d(dtype=wp.vec3)):
+    """Contact ``i`` of the force-closure term: position, inward normal (scaled by its weight), weight."""
+    p = palm_point
+    w = palm_weight
+    if i < num_fingers:
+        p = hand_sel[n, i]
+        w = 1.0
+    return point_pos[n, p], -w * point_normal[n, p], w
+
+
+@wp.kernel
+def _fc_sums(
+    # Model:
+    num_fingers: int,
+    palm_point: int,
+    palm_weight: float,
+    # Data in:
+    hand_sel: wp.array2d(dtype=wp.int32),
+    point_pos: wp.array2d(dtype=wp.vec3),
+    point_normal: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    fc_x: wp.array(dtype=wp.vec3),  # sum of w_i x_i
+    fc_f: wp.array(dtype=wp.vec3),  # sum of w_i n_i
+):
+    n, i = wp.tid()
+    x, f, w = _fc_contact(n, i, num_fingers, palm_point, palm_weight, hand_sel, point_pos, point_normal)
+    wp.atomic_add(fc_x, n, w * x)
+    wp.atomic_add(fc_f, n, f)
+
+
+@wp.kernel
+def _fc_torques(
+    # Model:
+    num_fingers: int,
+    palm_point: int,
+    palm_weight: float,
+    inv_weight: float,  # 1 / sum of the weights
+    # Data in:
+    hand_sel: wp.array2d(dtype=wp.int32),
+    point_pos: wp.array2d(dtype=wp.vec3),
+    point_normal: wp.array2d(dtype=wp.vec3),
+    fc_x: wp.array(dtype=wp.vec3),
+    # Data out:
+    fc_t: wp.array(dtype=wp.vec3),  # sum of w_i (x_i - c) x n_i
+):
+    n, i = wp.tid()
+    x, f, w = _fc_contact(n, i, num_fingers, palm_point, palm_weight, hand_sel, point_pos, point_normal)
+    wp.atomic_add(fc_t, n, wp.cross(x - inv_weight * fc_x[n], f))
+
+
+@wp.kernel
+def _fc_terms(
+    # Model:
+    inv_length2: float,
+    # Data in:
+    fc_f: wp.array(dtype=wp.vec3),
+    fc_t: wp.array(dtype=wp.vec3),
+    # Data out:
+    terms: wp.array2d(dtype=float),
+):
+    n = wp.tid()
+    wp.atomic_add(terms, n, T_FC, wp.dot(fc_f[n], fc_f[n]) + inv_length2 * wp.dot(fc_t[n], fc_t[n]))
+
+
+@wp.kernel
+def _pregrasp_q(
+    # Model:
+    open_pose: wp.array(dtype=float),
+    close_mask: wp.array(dtype=float),  # 1 on the closing joints
+    fraction: float,
+    lower: wp.array(dtype=float),
+    upper: wp.array(dtype=float),
+    # Data in:
+    q: wp.array2d(dtype=float),
+    # Data out:
+    q_pre: wp.array2d(dtype=float),
+):
+    n, j = wp.tid()
+    v = q[n, j]
+    q_pre[n, j] = wp.clamp(v + fraction * close_mask[j] * (open_pose[j] - v), lower[j], upper[j])
 
 
 @wp.kernel
@@ -327,6 +422,17 @@ def geom_arrays(geoms, device) -> dict:
             "pose": wp.array(pose, dtype=wp.transform, device=device), "size": wp.array(size, dtype=wp.vec3, device=device)}
 
 
+def palm_point(hand_model) -> int:
+    """Global point index of the palm's contact in the force-closure term: the auxiliary point on the
+    palm (link 0) nearest the centre of the palm's auxiliary points (the palmar face's middle)."""
+    sl = hand_model.point_slices["aux"]
+    idx = np.arange(sl.start, sl.stop)[hand_model.points.link[sl] == 0]
+    if not len(idx):
+        return sl.start if sl.stop > sl.start else 0
+    pos = hand_model.points.pos[idx]
+    return int(idx[np.argmin(np.linalg.norm(pos - pos.mean(0), axis=1))])
+
+
 @dataclass
 class EnergyModel:
     """Static tables for the energy: hand geometry, candidate sets, object batch, weights."""
@@ -350,10 +456,18 @@ class EnergyModel:
     num_aux: int
     sphere_start: int
     num_spheres: int
+    open_pose: wp.array = None  # (dof,) for the pre-grasp term
+    close_mask: wp.array = None  # (dof,) 1 on the closing joints
+    pre_fraction: float = 0.25
+    use_pre: bool = False  # the pre-grasp term has a non-zero weight
+    palm_point: int = 0  # global point index of the palm's contact in the force-closure term
+    palm_weight: float = 1.0
+    fc_length: float = 0.05  # m: torques in the force-closure term are divided by this
 
     @staticmethod
     def build(hand_model, hand: HandArrays, objects, cand_pos: np.ndarray, cand_normal: np.ndarray,
-              weights: dict, alpha: float, cand_weight: np.ndarray | None = None) -> "EnergyModel":
+              weights: dict, alpha: float, cand_weight: np.ndarray | None = None, palm_weight: float = 1.0,
+              fc_length: float = 0.05, pre_fraction: float = 0.25) -> "EnergyModel":
         dev = hand.device
         ga = geom_arrays(hand_model.geoms, dev)
         sl_aux, sl_sph = hand.point_slices["aux"], hand.point_slices["sphere"]
@@ -371,6 +485,10 @@ class EnergyModel:
             weights=wp.array(np.array([weights[t] for t in TERMS], np.float32), dtype=float, device=dev),
             alpha=float(alpha), aux_start=sl_aux.start, num_aux=sl_aux.stop - sl_aux.start,
             sphere_start=sl_sph.start, num_spheres=sl_sph.stop - sl_sph.start,
+            palm_point=palm_point(hand_model), palm_weight=float(palm_weight), fc_length=float(fc_length),
+            open_pose=wp.array(hand_model.open_pose.astype(np.float32), dtype=float, device=dev),
+            close_mask=wp.array((hand_model.close_direction != 0).astype(np.float32), dtype=float, device=dev),
+            pre_fraction=float(pre_fraction), use_pre=float(weights.get("pre", 0.0)) > 0.0,
         )
 
 
@@ -388,12 +506,29 @@ class EnergyData:
     point_pos_detached: wp.array  # (N, P)
     sphere_sign: wp.array  # (N, spheres): -1 inside, +1 outside, 0 clear (from the detached copy)
     sample_hits: wp.array  # (N, samples): which primitives each object sample is inside (from the detached copy)
+    fc_x: wp.array  # (N,) force-closure sums: weighted contact positions, normals, torques
+    fc_f: wp.array
+    fc_t: wp.array
+    pre: FKData | None = None  # the pre-grasp (shares the root pose arrays), with its own detached copies
+    pre_link_detached: wp.array | None = None
+    pre_point_detached: wp.array | None = None
+    pre_sphere_sign: wp.array | None = None
+    pre_sample_hits: wp.array | None = None
 
     @staticmethod
     def zeros(m: EnergyModel, n: int, requires_grad: bool = True) -> "EnergyData":
         dev = m.hand.device
+        fk = FKData.zeros(m.hand, n, requires_grad=requires_grad)
+        pre = {}
+        if m.use_pre:
+            p = FKData.zeros(m.hand, n, requires_grad=requires_grad)
+            p.root_pos, p.root_quat = fk.root_pos, fk.root_quat  # the same pose: gradients add up there
+            pre = dict(pre=p, pre_link_detached=wp.zeros((n, m.hand.num_links), dtype=wp.transform, device=dev),
+                       pre_point_detached=wp.zeros((n, m.hand.num_points), dtype=wp.vec3, device=dev),
+                       pre_sphere_sign=wp.zeros((n, max(1, m.num_spheres)), dtype=float, device=dev),
+                       pre_sample_hits=wp.zeros((n, m.objects.num_samples), dtype=wp.int32, device=dev))
         return EnergyData(
-            fk=FKData.zeros(m.hand, n, requires_grad=requires_grad),
+            fk=fk,
             grasp_object=wp.zeros(n, dtype=wp.int32, device=dev),
             hand_sel=wp.zeros((n, m.num_fingers), dtype=wp.int32, device=dev),
             obj_sel=wp.full((n, m.num_fingers), -1, dtype=wp.int32, device=dev),
@@ -403,6 +538,10 @@ class EnergyData:
             point_pos_detached=wp.zeros((n, m.hand.num_points), dtype=wp.vec3, device=dev),
             sphere_sign=wp.zeros((n, max(1, m.num_spheres)), dtype=float, device=dev),
             sample_hits=wp.zeros((n, m.objects.num_samples), dtype=wp.int32, device=dev),
+            fc_x=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
+            fc_f=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
+            fc_t=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
+            **pre,
         )
 
 
@@ -433,6 +572,23 @@ def energy_and_gradient(m: EnergyModel, d: EnergyData, tape, seed):
     tape.backward(grads={d.total: seed})
 
 
+def _penetration(m: EnergyModel, d: EnergyData, fk: FKData, link_det, point_det, sphere_sign, hits, term: int):
+    """The ``pen`` term of the hand in ``fk`` (its detached copies already written) into ``d.terms[:, term]``."""
+    n, dev, o = d.fk.num_grasps, m.hand.device, m.objects
+    geoms = (m.geom_link, m.geom_kind, m.geom_pose, m.geom_size, m.geom_link.shape[0], o.samples, d.grasp_object)
+    wp.launch(_object_in_hand_hits, dim=(n, o.num_samples), inputs=[*geoms, link_det], outputs=[hits],
+              device=dev, record_tape=False)  # no adjoint: its inputs are detached
+    wp.launch(_object_in_hand_terms, dim=(n, o.num_samples), inputs=[*geoms, fk.link_pose, link_det, hits, term],
+              outputs=[d.terms], device=dev)
+    if m.num_spheres:
+        wp.launch(_sphere_inside, dim=(n, m.num_spheres),
+                  inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, point_det],
+                  outputs=[sphere_sign], device=dev, record_tape=False)  # no adjoint: its inputs are detached
+        wp.launch(_hand_in_object_terms, dim=(n, m.num_spheres),
+                  inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, fk.point_pos, sphere_sign, term],
+                  outputs=[d.terms], device=dev)
+
+
 def grasp_energy(m: EnergyModel, d: EnergyData):
     """FK, every energy term and the weighted total for all grasps in ``d`` (tape-differentiable)."""
     n, dev, o = d.fk.num_grasps, m.hand.device, m.objects
@@ -449,21 +605,29 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
         wp.launch(_aux_terms, dim=(n, m.num_aux), inputs=[o.mesh_ids, m.aux_start, 1.0 / m.num_aux, d.grasp_object, d.fk.point_pos],
                   outputs=[d.terms], device=dev)
     wp.launch(_joint_terms, dim=(n, m.hand.dof), inputs=[m.lower, m.upper, d.fk.q], outputs=[d.terms], device=dev)
-    geoms = (m.geom_link, m.geom_kind, m.geom_pose, m.geom_size, m.geom_link.shape[0], o.samples, d.grasp_object)
-    wp.launch(_object_in_hand_hits, dim=(n, o.num_samples), inputs=[*geoms, d.link_pose_detached], outputs=[d.sample_hits],
-              device=dev, record_tape=False)  # no adjoint: its inputs are detached
-    wp.launch(_object_in_hand_terms, dim=(n, o.num_samples), inputs=[*geoms, d.fk.link_pose, d.link_pose_detached, d.sample_hits],
-              outputs=[d.terms], device=dev)
-    if m.num_spheres:
-        wp.launch(_sphere_inside, dim=(n, m.num_spheres),
-                  inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, d.point_pos_detached],
-                  outputs=[d.sphere_sign], device=dev, record_tape=False)  # no adjoint: its inputs are detached
-        wp.launch(_hand_in_object_terms, dim=(n, m.num_spheres),
-                  inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, d.fk.point_pos, d.sphere_sign],
-                  outputs=[d.terms], device=dev)
+    _penetration(m, d, d.fk, d.link_pose_detached, d.point_pos_detached, d.sphere_sign, d.sample_hits, T_PEN)
     if m.pairs.shape[0]:
         wp.launch(_self_penetration_terms, dim=(n, m.pairs.shape[0]),
                   inputs=[m.pairs, m.hand.point_radius, d.fk.point_pos, d.point_pos_detached], outputs=[d.terms], device=dev)
+    if m.use_pre:  # the pre-grasp's penetration
+        p = d.pre
+        wp.launch(_pregrasp_q, dim=(n, m.hand.dof), inputs=[m.open_pose, m.close_mask, m.pre_fraction, m.lower, m.upper, d.fk.q],
+                  outputs=[p.q], device=dev)
+        forward_kinematics(m.hand, p)
+        wp.launch(_detach_transforms, dim=p.link_pose.shape, inputs=[p.link_pose], outputs=[d.pre_link_detached], device=dev,
+                  record_tape=False)
+        wp.launch(_detach_vec3, dim=p.point_pos.shape, inputs=[p.point_pos], outputs=[d.pre_point_detached], device=dev,
+                  record_tape=False)
+        _penetration(m, d, p, d.pre_link_detached, d.pre_point_detached, d.pre_sphere_sign, d.pre_sample_hits, T_PRE)
+    nc = m.num_fingers + 1  # the fingers and the palm
+    fc = (m.num_fingers, m.palm_point, m.palm_weight)
+    for a in (d.fc_x, d.fc_f, d.fc_t):
+        a.zero_()
+    wp.launch(_fc_sums, dim=(n, nc), inputs=[*fc, d.hand_sel, d.fk.point_pos, d.fk.point_normal], outputs=[d.fc_x, d.fc_f],
+              device=dev)
+    wp.launch(_fc_torques, dim=(n, nc), inputs=[*fc, 1.0 / (m.num_fingers + m.palm_weight), d.hand_sel, d.fk.point_pos,
+              d.fk.point_normal, d.fc_x], outputs=[d.fc_t], device=dev)
+    wp.launch(_fc_terms, dim=n, inputs=[1.0 / m.fc_length**2, d.fc_f, d.fc_t], outputs=[d.terms], device=dev)
     wp.launch(_total, dim=n, inputs=[m.weights, d.terms], outputs=[d.total], device=dev)
 
 

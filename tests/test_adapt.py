@@ -55,16 +55,19 @@ def _warp_terms(ad, obj, rp, rq, q, hs, osel):
 def _torch(ad):
     o = ad.objects
     return TorchEnergy(ad.hand, o.vertices, o.faces, o.samples.numpy(), ad.cand_host[0], ad.cand_host[1], ad.weights, ad.cfg.alpha,
-                       cand_weight=ad.cand_weight)
+                       cand_weight=ad.cand_weight, palm_weight=ad.cfg.fc_palm, fc_length=ad.cfg.fc_length,
+                       pre_fraction=ad.cfg.pregrasp_fraction)
 
 
 @pytest.mark.parametrize("name,designated_weight", [("inspire", 1.0), ("shadow", 1.0), ("inspire", 4.0)])
 def test_energy_and_gradients_match_torch_reference(hands, drill, name, designated_weight, device):
     spray = generate_object("spray_bottle", 0, 1)
     ad = Adapter(hands[name], [drill, spray], [from_regions(drill), from_regions(spray)], device,
-                 AdaptConfig(num_samples=256, seed=3, designated_weight=designated_weight))
+                 AdaptConfig(num_samples=256, seed=3, designated_weight=designated_weight, weights={"fc": 300.0, "pre": 3000.0}, fc_palm=1.5))
     assert ad.cand_weight.max() == designated_weight and ad.cand_weight.min() == 1.0
     obj, rp, rq, q, hs, osel = _state(ad, 3)
+    # off the joint limits, where the limit term and the pre-grasp's clamp have kinks (no single gradient)
+    q = np.clip(q, hands[name].lower + 1e-4, hands[name].upper - 1e-4)
     terms, total, gq, gp, gr = _warp_terms(ad, obj, rp, rq, q, hs, osel)
     ref = _torch(ad)
     T = lambda x: torch.tensor(np.asarray(x, np.float32), dtype=torch.float64)  # noqa: E731
@@ -73,6 +76,7 @@ def test_energy_and_gradients_match_torch_reference(hands, drill, name, designat
     ref.total(tt).sum().backward()
     tt = tt.detach().numpy()
     assert (terms[:, TERMS.index("pen")] > 0).any() and (terms[:, TERMS.index("prior")] > 0).all()
+    assert (terms[:, TERMS.index("fc")] > 0).all() and (terms[:, TERMS.index("pre")] > 0).any()
     scale = np.abs(tt).max(0) + 1e-9
     assert np.all(np.abs(terms - tt) <= 1e-4 * scale + 1e-7)
     np.testing.assert_allclose(total, ref.total(torch.tensor(tt)).numpy(), rtol=1e-4)
