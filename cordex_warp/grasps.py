@@ -211,6 +211,25 @@ class GraspSet:
         return GraspSet(meta, arrays)
 
 
+def pose_grasp_set(hand, root_pos, root_quat, q, objects: list[dict] | None = None, object_index=None, **meta) -> GraspSet:
+    """A grasp set of bare poses of ``hand`` (no targets, energies or contact measurements: zeros and
+    -1 there, NaN distances): ``objects`` the meta entries ({"id", "path", ...}; none for grasps in
+    another frame, whose ``object_index`` is then -1), ``meta`` extra meta keys (e.g. ``stage``)."""
+    q = hand.check_q(q)
+    n, f = len(q), len(hand.fingers)
+    objects = list(objects or [])
+    oi = np.asarray(object_index if object_index is not None else np.full(n, 0 if objects else -1), np.int32).reshape(n)
+    arrays = dict(root_pos=np.asarray(root_pos, np.float64).reshape(n, 3), root_quat=np.asarray(root_quat, np.float64).reshape(n, 4),
+                  q=q, q_full=hand.full_q(q), object_index=oi, hand_point=np.zeros((n, f), np.int32),
+                  object_candidate=np.full((n, f), -1, np.int32), terms=np.zeros((n, 0)), energy=np.zeros(n),
+                  energy_initial=np.zeros(n), contact_distance=np.full((n, f), np.nan), target_distance=np.full((n, f), np.nan),
+                  penetration=np.zeros(n))
+    base = {"hand": hand.name, "hand_source": "builtin" if hand.source == "builtin" else hand.source, "actuated": list(hand.actuated),
+            "joints": hand.joint_names, "fingers": list(hand.fingers), "terms": [],
+            "hand_point_links": [hand.links[i].name for i in hand.points.link], "objects": objects, "contacts": [None] * len(objects)}
+    return GraspSet({**base, **meta}, arrays)
+
+
 def save_grasps(path: str, meta: dict, arrays: dict):
     GraspSet(meta, arrays).save(path)
 

@@ -14,13 +14,7 @@ HANDS = ("inspire", "shadow")
 VARIANTS = ("full", "no_image", "no_importance", "no_local_attention", "dro")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_torch_thread():
-    """Small batched ops run faster on one thread of the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(autouse=True)

@@ -12,13 +12,7 @@ from cordex_warp.errors import CordexError
 HANDS = ("inspire", "shadow")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_torch_thread():
-    """The IK's small batched ops run 10-20x slower with 2 threads on a loaded 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -24,16 +24,9 @@ def drill(tmp_path_factory):
 
 
 def _grasp_file(path, h, object_path, object_id, rp, rq, q):
-    from cordex_warp.grasps import save_grasps
+    from cordex_warp.grasps import pose_grasp_set
 
-    n, f = len(q), len(h.fingers)
-    meta = {"hand": h.name, "hand_source": "builtin", "actuated": list(h.actuated), "joints": h.joint_names,
-            "fingers": list(h.fingers), "terms": [], "objects": [{"id": object_id, "name": object_id, "path": object_path}]}
-    arrays = dict(root_pos=rp, root_quat=rq, q=q, q_full=h.full_q(q), object_index=np.zeros(n, np.int32),
-                  hand_point=np.zeros((n, f), np.int32), object_candidate=np.full((n, f), -1, np.int32),
-                  terms=np.zeros((n, 0)), energy=np.zeros(n), energy_initial=np.zeros(n),
-                  contact_distance=np.zeros((n, f)), target_distance=np.zeros((n, f)), penetration=np.zeros(n))
-    save_grasps(str(path), meta, arrays)
+    pose_grasp_set(h, rp, rq, q, [{"id": object_id, "name": object_id, "path": object_path}]).save(str(path))
     return str(path)
 
 

@@ -14,7 +14,7 @@ import trimesh
 
 from cordex_warp.errors import CordexError
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 RUN_ARGS = ["--count", "2", "--category", "drill", "--category", "hammer", "--hand", "inspire", "--grasps", "4",
             "--iterations", "100", "--views", "2", "--no-newton", "--set", "split.val_fraction=0.5",

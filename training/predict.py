@@ -206,7 +206,7 @@ def write_predicted_grasps(path: str, predictor: Predictor, res: dict, obs: dict
     """Write recovered grasps: a grasp set on the object (object frame) when the object and both
     poses are known, else a camera-frame grasp set without an object. Returns (GraspSet, frame)."""
     from cordex_warp.errors import check_output
-    from cordex_warp.grasps import GraspSet
+    from cordex_warp.grasps import pose_grasp_set
 
     from .recovery import recovered_grasp_set
 
@@ -218,18 +218,11 @@ def write_predicted_grasps(path: str, predictor: Predictor, res: dict, obs: dict
         gs = recovered_grasp_set(predictor.hand, to_object_frame(res, obs["cam_pose"], obs["object_pose"]), obj, predictor.recovery.cfg)
         frame = "object"
     else:
-        h, n = predictor.hand, len(res["q"])
-        F = len(h.fingers)
         r = np.asarray(res["residual_mm"], np.float64) / 1000
-        arrays = {"root_pos": res["root_pos"], "root_quat": res["root_quat"], "q": res["q"], "q_full": h.full_q(res["q"]),
-                  "object_index": np.full(n, -1, np.int32), "hand_point": np.zeros((n, F), np.int32),
-                  "object_candidate": np.full((n, F), -1, np.int32), "terms": r[:, None], "energy": r,
-                  "energy_initial": np.asarray(res["residual_initial_mm"], np.float64) / 1000,
-                  "contact_distance": np.full((n, F), np.nan), "target_distance": np.full((n, F), np.nan), "penetration": np.full(n, np.nan)}
-        gs = GraspSet({"hand": h.name, "hand_source": "builtin" if h.source == "builtin" else h.source, "actuated": list(h.actuated),
-                       "joints": h.joint_names, "fingers": list(h.fingers), "terms": ["recovery_residual"],
-                       "hand_point_links": [h.links[i].name for i in h.points.link], "objects": [], "contacts": [],
-                       "stage": "predict", "frame": "camera", "intrinsics": np.asarray(obs["intrinsics"]).tolist()}, arrays)
+        gs = pose_grasp_set(predictor.hand, res["root_pos"], res["root_quat"], res["q"], stage="predict", frame="camera",
+                            terms=["recovery_residual"], intrinsics=np.asarray(obs["intrinsics"]).tolist())
+        gs.arrays.update(terms=r[:, None], energy=r, energy_initial=np.asarray(res["residual_initial_mm"], np.float64) / 1000,
+                         penetration=np.full(len(r), np.nan))
         frame = "camera"
     gs.meta.update(stage="predict", checkpoint=os.path.abspath(predictor.checkpoint), checkpoint_step=predictor.step)
     gs.save(path)

@@ -629,7 +629,7 @@ def recovered_grasp_set(hand, result: dict, object_path: str, cfg: RecoveryConfi
 
     import trimesh
 
-    from cordex_warp.grasps import GraspSet
+    from cordex_warp.grasps import pose_grasp_set
     from cordex_warp.npz_io import sha256_file
     from cordex_warp.scenes.object_usd import read_object_usd
 
@@ -666,17 +666,12 @@ def recovered_grasp_set(hand, result: dict, object_path: str, cfg: RecoveryConfi
         contact[:, f] = dist[np.arange(n), cand[best]]
     res = np.asarray(result.get("residual_mm", np.zeros(n)), np.float64).reshape(n) / 1000
     res0 = np.asarray(result.get("residual_initial_mm", res * 1000), np.float64).reshape(n) / 1000
-    arrays = {"root_pos": rp, "root_quat": rq, "q": q, "q_full": hand.full_q(q), "object_index": np.zeros(n, np.int32),
-              "hand_point": hand_point, "object_candidate": np.full((n, F), -1, np.int32), "terms": res[:, None],
-              "energy": res, "energy_initial": res0, "contact_distance": contact, "target_distance": np.full((n, F), np.nan),
-              "penetration": np.maximum(sd.max(1), 0.0)}
     path = os.path.abspath(object_path)
-    meta = {"hand": hand.name, "hand_source": "builtin" if hand.source == "builtin" else hand.source,
-            "actuated": list(hand.actuated), "joints": hand.joint_names, "fingers": list(hand.fingers), "terms": ["recovery_residual"],
-            "hand_point_links": [hand.links[i].name for i in hand.points.link],
-            "objects": [{"id": asset.name, "name": asset.name, "path": path, "sha256": sha256_file(path)}],
-            "contacts": [None], "stage": "recovery", "config": to_dict(cfg)}
-    return GraspSet(meta, arrays)
+    gs = pose_grasp_set(hand, rp, rq, q, [{"id": asset.name, "name": asset.name, "path": path, "sha256": sha256_file(path)}],
+                        terms=["recovery_residual"], stage="recovery", config=to_dict(cfg))
+    gs.arrays.update(hand_point=hand_point, terms=res[:, None], energy=res, energy_initial=res0, contact_distance=contact,
+                     penetration=np.maximum(sd.max(1), 0.0))
+    return gs
 
 
 def write_recovered_grasps(path: str, hand, result: dict, object_path: str, cfg: RecoveryConfig | None = None, asset=None):
