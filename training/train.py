@@ -6,8 +6,8 @@ A training folder (``--out``) holds:
 ``last.pt``         the latest checkpoint: weights, optimiser state, random-number state, step,
                     settings, the hand's D(R,O) cloud (resume from here; ``torch.load`` with
                     ``weights_only=True`` reads it)
-``best.pt``         the weights of the lowest validation loss so far (no optimiser state): what
-                    ``cordex predict`` takes
+``best.pt``         the weights of the lowest validation D error so far (mean |D - D_true| of the
+                    prior's predictions on the val split; no optimiser state): what ``cordex predict`` takes
 ``log.csv``         one row per training step and per validation: step, split, loss terms,
                     D error (mm), learning rate, samples/s
 ``loss.png``        the loss curves (training and validation)
@@ -171,7 +171,8 @@ def _d_error_mm(pred, hand_points) -> float:
 def _row(step: int, split: str, terms: dict, d_err: float, lr: float, sps: float) -> dict:
     r = {"step": step, "split": split, "d_err_mm": f"{d_err:.4f}", "lr": f"{lr:.3e}", "samples_per_s": f"{sps:.2f}"}
     for k in ("total", "distance", "kl", "pose", "penetration", "importance"):
-        r[k] = f"{float(terms.get(k, 0.0)):.6g}"
+        v = terms.get(k, 0.0)
+        r[k] = f"{float(v.detach() if torch.is_tensor(v) else v):.6g}"
     return r
 
 
@@ -331,8 +332,8 @@ def train(run: str, hand_name: str, out: str, cfg: TrainConfig | None = None, sa
             last_val = validate_now()
             if rank == 0 and last_val:
                 rows.append(_row(step, "val", last_val, last_val["d_err_mm"], _lr(cfg, step - 1), 0.0))
-                if last_val["total"] < best_val:
-                    best_val = last_val["total"]
+                if last_val["d_err_mm"] < best_val:  # the D error of the prior's predictions: what recovery turns into grasps
+                    best_val = last_val["d_err_mm"]
                     save(best, full=False)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps or out_of_time:
             if rank == 0:
