@@ -17,7 +17,8 @@ protocol) of the grasps and of two bad controls of each (the hand fully opened a
 pose; the grasp moved 5 cm further from the object's centre), with the successes under several
 initial-penetration limits; with
 ``--reference-substeps S`` also the stable flags of MuJoCo C (its own collision detection, one
-grasp at a time, S substeps per step) as an independent check. This is an evaluation, not a timed
+grasp at a time, S substeps per step: ``cordex_warp.crosscheck.simulate_reference``, what
+``cordex crosscheck`` runs on a results file) as an independent check. This is an evaluation, not a timed
 benchmark; it prints a table and writes JSON (``--out``).
 """
 
@@ -123,8 +124,11 @@ def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None
         row[f"success_pen{lim}"] = int((res["success"][g] & (pen[g] <= lim * 1e-3)).sum())
         row[f"opened_success_pen{lim}"] = int((res["success"][o] & (pen[o] <= lim * 1e-3)).sum())
     if args.reference_substeps:
-        ref = Verifier(h, hand_usd, obj_usd, a, 1, VerifyConfig(backend="mujoco_cpu", substeps=args.reference_substeps), args.device)
-        cs = np.array([ref.run(r["root_pos"][i : i + 1], r["root_quat"][i : i + 1], r["q"][i : i + 1])["stable"][0] for i in range(n)])
+        from cordex_warp.crosscheck import simulate_reference
+
+        # the cross-check's reference (cordex crosscheck): MuJoCo C, one grasp at a time, the batched run's protocol
+        cs = simulate_reference(h, hand_usd, [(obj_usd, a)], np.zeros(n, np.int64), r["root_pos"], r["root_quat"], r["q"],
+                                v.cfg, args.reference_substeps, args.device)["stable"]
         ws = res["stable"][g]
         row.update(reference_stable=int(cs.sum()), both_stable=int((cs & ws).sum()), agree=float(np.mean(cs == ws)),
                    # per adapted grasp, for any penetration limit after the fact

@@ -832,6 +832,33 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
         pass
 
 
+# ----------------------------------------------------------------------------------- crosscheck
+def _crosscheck_options(fn):
+    from .config import click_options
+    from .crosscheck import CrosscheckConfig
+
+    return click_options(CrosscheckConfig)(fn)
+
+
+@main.command("crosscheck")
+@click.argument("results")
+@click.option("--grasps", default=None, help="The results' grasp set (default: the one the results file records).")
+@_crosscheck_options
+@set_option
+@device_option
+@click.option("--hand", default=None, help="Hand (built-in name or file), where the grasp set's is not built in.")
+@json_option
+def crosscheck_cmd(results, grasps, sets, device, hand, as_json, **opts):
+    """Re-simulate a sample of verified grasps in MuJoCo C (its own contacts) and compare the stable and success verdicts."""
+    from .crosscheck import CrosscheckConfig, crosscheck, format_report
+
+    cfg = _config(CrosscheckConfig, opts, sets)
+    log = None if as_json else (lambda line: click.echo(f"  {line}", err=True))
+    with _quiet_stdout():
+        s = crosscheck(results, grasps, config=cfg, device=device, hand=hand, log=log)
+    _emit(as_json, s, format_report(s))
+
+
 # ----------------------------------------------------------------------------------- snapshot
 def _snapshot_options(fn):
     from .config import click_options

@@ -176,6 +176,11 @@ def test_a_resumed_training_equals_an_uninterrupted_one(run, tmp_path, device, o
         assert os.path.getsize(os.path.join(b, name)) > 0
     assert open(os.path.join(b, "loss.png"), "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     assert "optimizer" not in load_checkpoint(os.path.join(b, "best.pt"))  # best.pt: weights only
+    # a time limit stops with a checkpoint, to be resumed (the limit is not a setting that must match)
+    r = cordex("train", "--run", run, "--hand", "inspire", "--out", b, "--steps", "10", *TINY, "--set", "train.max_seconds=0.001",
+               "--device", device, "--json")
+    assert '"steps_this_run": 1' in r.stdout and '"finished": false' in r.stdout
+    assert load_checkpoint(os.path.join(b, "last.pt"))["step"] == 5
     # the same folder with other settings is refused, naming the setting
     refused(cordex("train", "--run", run, "--hand", "inspire", "--out", b, "--steps", "5", *TINY, "--lr", "0.001", check=False),
             "train.lr", "--restart")

@@ -1,0 +1,159 @@
+"""The MuJoCo C cross-check of verification results: counts, planted mismatches, bad input.
+
+The grasps are tests/test_verify.py's: the Inspire hand closed on the bar, the same grasp opened,
+and moved away from the bar (one success, two failures), verified with a short protocol.
+"""
+
+import json
+import os
+
+import numpy as np
+import pytest
+from test_verify import SHORT, _grasp_file, _variants, bar_asset
+
+from cordex_warp.errors import CordexError
+
+
+@pytest.fixture(scope="module")
+def verified(tmp_path_factory, hands, device):
+    """(grasp set, results) of the three bar grasps, verified with the short protocol."""
+    from cordex_warp.scenes.object_usd import write_object_usd
+    from cordex_warp.verify import VerifyConfig, verify_grasp_set
+
+    d = tmp_path_factory.mktemp("crosscheck")
+    a = bar_asset()
+    obj = str(d / "bar.usda")
+    write_object_usd(a, obj)
+    h = hands["inspire"]
+    gp = _grasp_file(d / "g.npz", h, obj, *_variants(h))
+    out = str(d / "res.npz")
+    verify_grasp_set(gp, out, VerifyConfig(**SHORT), device=device, batch=3)
+    return gp, out
+
+
+def _check_counts(s):
+    for key in ("stable", "success"):
+        c = s[key]
+        assert c["both"] + c["batched_only"] + c["reference_only"] + c["neither"] == s["sampled"]
+        assert c["agree"] == c["both"] + c["neither"]
+        assert 0.0 <= c["agreement"] <= 1.0
+    assert len(s["per_grasp"]) == len(s["indices"]) == s["sampled"]
+    assert len(s["disagreements"]) == sum(r["batched_stable"] != r["reference_stable"] or
+                                          r["batched_success"] != r["reference_success"] for r in s["per_grasp"])
+
+
+def test_crosscheck_samples_both_verdicts_and_counts_add_up(verified, device):
+    from cordex_warp.crosscheck import crosscheck, format_report
+    from cordex_warp.verify import VerifyResults
+
+    gp, out = verified
+    assert list(VerifyResults.load(out).arrays["success"]) == [True, False, False]
+    s = crosscheck(out, sample=2, seed=0, substeps=2, device=device)  # the grasp set from the results' meta
+    assert s["sampled"] == 2 and s["total"] == 3 and os.path.samefile(s["grasps"], gp)
+    assert 0 in s["indices"]  # stratified: the only success is drawn, with one failure
+    assert s["reference"] == {"backend": "mujoco_cpu", "substeps": 2, "dt": 0.01, "runs_per_grasp": 1}
+    _check_counts(s)
+    for r in s["per_grasp"]:
+        assert len(r["batched_displacement_mm"]) == len(r["reference_displacement_mm"]) == 6
+    json.dumps(s, allow_nan=False)  # strict JSON
+    text = format_report(s)
+    assert "stable agrees on" in text and "of 3 grasps" in text
+
+
+def test_a_planted_mismatch_is_reported_with_its_grasp(verified, tmp_path, device):
+    from cordex_warp.crosscheck import crosscheck, format_report
+    from cordex_warp.verify import VerifyResults
+
+    gp, out = verified
+    r = VerifyResults.load(out)
+    arrays = dict(r.arrays)
+    arrays["stable"] = arrays["stable"].copy()
+    arrays["stable"][2] = True  # the hand 8 cm from the bar "held" it: the reference lets it drift away
+    planted = str(tmp_path / "planted.npz")
+    VerifyResults(r.meta, arrays).save(planted)
+    s = crosscheck(planted, gp, sample=3, substeps=2, device=device)  # results moved: the grasp set given
+    _check_counts(s)
+    d = {x["grasp_index"]: x for x in s["disagreements"]}
+    assert 2 in d and d[2]["batched_stable"] and not d[2]["reference_stable"]
+    assert "does not match their own displacements" in d[2]["reason"]
+    assert max(d[2]["reference_displacement_mm"]) > 20.0  # nothing holds the bar
+    assert s["stable"]["batched_only"] >= 1
+    assert "     2 " in format_report(s)
+
+
+def test_crosscheck_bad_input_raises(verified, tmp_path, hands, device):
+    from cordex_warp.crosscheck import CrosscheckConfig, crosscheck
+
+    gp, out = verified
+    with pytest.raises(CordexError, match="no such file"):
+        crosscheck(str(tmp_path / "missing.npz"), device=device)
+    with pytest.raises(CordexError, match="must be >= 1"):
+        crosscheck(out, sample=0, device=device)
+    with pytest.raises(CordexError, match="must be an integer"):
+        crosscheck(out, sample=1.5, device=device)
+    with pytest.raises(CordexError, match="must be >= 0"):
+        CrosscheckConfig(substeps=-1)
+    # results of another grasp set
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    with np.load(gp) as z:
+        obj = json.loads(str(z["meta"]))["objects"][0]["path"]
+    other = _grasp_file(tmp_path / "other.npz", h, os.path.join(os.path.dirname(gp), obj), rp[:2], rq[:2], q[:2])
+    with pytest.raises(CordexError, match="another grasp set"):
+        crosscheck(out, other, sample=1, device=device)
+    # moved away from their grasp set, without --grasps
+    import shutil
+
+    moved = str(tmp_path / "elsewhere" / "res.npz")
+    os.makedirs(os.path.dirname(moved))
+    shutil.copy(out, moved)
+    with pytest.raises(CordexError, match="is missing"):
+        crosscheck(moved, sample=1, device=device)
+    with pytest.raises(CordexError):  # not a results file
+        crosscheck(gp, sample=1, device=device)
+
+
+def test_reference_config_keeps_the_protocol_and_splits_parallel_pushes():
+    from cordex_warp.crosscheck import reference_config
+    from cordex_warp.verify import VerifyConfig, ejection_bound
+
+    p = VerifyConfig(friction=2.0, ke=500.0, push_steps=30)
+    (c,) = reference_config(p, 8)
+    assert (c.backend, c.substeps, c.friction, c.ke, c.push_steps, c.directions) == ("mujoco_cpu", 8, 2.0, 500.0, 30, p.directions)
+    assert reference_config(p)[0].substeps == p.substeps
+    par = VerifyConfig(mode="parallel")
+    cs = reference_config(par, 4)
+    assert [x.directions for x in cs] == [(d,) for d in par.directions] and all(x.mode == "sequence" for x in cs)
+    # one push from the closed grasp: the same ejection bound per direction as the parallel protocol's
+    np.testing.assert_allclose([ejection_bound(x)[0] for x in cs], ejection_bound(par))
+
+
+def test_the_sample_is_seeded_and_holds_successes_and_failures():
+    from cordex_warp.crosscheck import draw_sample
+
+    success = np.zeros(100, bool)
+    success[[3, 50]] = True  # 2 % succeed: a proportional sample of 10 would hold none
+    a = draw_sample(success, 10, seed=4)
+    assert len(a) == 10 and len(set(a.tolist())) == 10 and success[a].sum() == 1
+    np.testing.assert_array_equal(a, draw_sample(success, 10, seed=4))
+    assert not np.array_equal(a, draw_sample(success, 10, seed=5))
+    assert success[draw_sample(success, 10, 0, stratify=False)].sum() <= 2
+    assert len(draw_sample(success, 500, 0)) == 100  # all of them, once
+    assert draw_sample(np.ones(5, bool), 3, 0).tolist() == sorted(draw_sample(np.ones(5, bool), 3, 0).tolist())
+
+
+def test_disagreement_reasons_name_the_simulator_and_the_push():
+    from cordex_warp.crosscheck import _reason
+    from cordex_warp.verify import VerifyConfig, ejection_bound
+
+    cfg = VerifyConfig()
+    bound = ejection_bound(cfg)
+    held = {"stable": True, "displacement": np.full(6, 0.004), "rotation": np.zeros(6)}
+    slid = {"stable": False, "displacement": np.array([0.004, 0.03, 0.05, 0.06, 0.06, 0.07]), "rotation": np.zeros(6)}
+    thrown = {"stable": False, "displacement": np.array([26.0, 60, 90, 120, 150, 160]), "rotation": np.zeros(6)}
+    nan = {"stable": False, "displacement": np.full(6, np.nan), "rotation": np.zeros(6)}
+    assert _reason(held, slid, cfg, bound).startswith("slid in MuJoCo C only: 30.0 mm after +y")
+    assert _reason(slid, held, cfg, bound).startswith("slid in batched only: 30.0 mm after +y")
+    assert _reason(held, thrown, cfg, bound).startswith("MuJoCo C ejected the object (26.00 m after +x")
+    assert _reason(held, nan, cfg, bound).startswith("MuJoCo C diverged")
+    assert "does not match their own displacements" in _reason(dict(slid, stable=True), held, cfg, bound)
