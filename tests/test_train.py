@@ -23,8 +23,16 @@ TINY = ["--preset", "tiny", "--batch", "2", "--set", "train.hand_points=64", "--
         "--set", "samples.height=64", "--set", "train.val_batches=1"]
 
 
-def cordex(*args, check=True, **kw):
-    r = subprocess.run([sys.executable, "-m", "cordex_warp.cli", *map(str, args)], capture_output=True, text=True, **kw)
+def cordex(*args, check=True):
+    """The CLI in this process (kernels and imports stay warm); an exception escaping it fails the test."""
+    from types import SimpleNamespace
+
+    from click.testing import CliRunner
+
+    from cordex_warp.cli import main
+
+    res = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    r = SimpleNamespace(returncode=res.exit_code, stdout=res.stdout, stderr=res.stderr)
     if check:
         assert r.returncode == 0, r.stderr[-3000:]
     return r
