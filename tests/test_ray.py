@@ -30,7 +30,12 @@ def cluster():
     mp = pytest.MonkeyPatch()
     for k, v in QUIET.items():
         mp.setenv(k, v)
+    from ray._common.utils import get_default_ray_temp_dir
+
     tmp = tempfile.mkdtemp(prefix="rt", dir="/tmp")  # Ray's unix sockets need a short path
+    # the head writes its address file into Ray's default temp folder even with temp_dir given (ray 2.x), and
+    # fails on a fresh machine where that folder does not exist yet
+    os.makedirs(get_default_ray_temp_dir(), exist_ok=True)
     node = {"num_cpus": 1, "object_store_memory": 80 * 1024 * 1024, "node_ip_address": "127.0.0.1"}
     c = Cluster(initialize_head=True, enable_token_auth=False, head_node_args={**node, "include_dashboard": False,
                                                                               "temp_dir": tmp})
