@@ -307,6 +307,9 @@ def test_eval_tables_a_checkpoint_beside_the_data_engine(run, trained, tmp_path,
     assert int(np.sum(res.arrays["success"])) == s["rows"]["full"]["all"]["success"]
     assert "| full |" in open(os.path.join(out, "table.md")).read()
     assert open(os.path.join(out, "chart.png"), "rb").read(4) == b"\x89PNG"
+    assert set(s["sheets"]["full"]) <= {"drill", "hammer"} and s["sheets"]["full"]  # pictures of the predicted grasps
+    for name in s["sheets"]["full"].values():
+        assert open(os.path.join(out, name), "rb").read(4) == b"\x89PNG"
     refused(cordex("eval", "--run", run, "--hand", "shadow", "--checkpoint", os.path.join(trained, "best.pt"), "--out",
                    str(tmp_path / "e2"), check=False), "shadow")
 

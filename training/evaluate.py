@@ -11,8 +11,9 @@ itself (the run's adapted grasps of the same objects and their verification: wha
 from). Rates come with Wilson 95 % intervals, since counts per category are small.
 
 Outputs in ``--out``: ``grasps_<label>.npz`` / ``verify_<label>.npz`` (the predicted grasp set and
-its verification, for ``cordex view``), ``table.md``, ``table.csv``, ``chart.png`` and
-``eval.json`` (the protocol, the commit, every count).
+its verification, for ``cordex view``), ``table.md``, ``table.csv``, ``chart.png``, ``sheet_<label>_<category>.png``
+(pictures of predicted grasps, successes first, coloured by the verdict) and ``eval.json`` (the
+protocol, the commit, every count).
 """
 
 from __future__ import annotations
@@ -149,7 +150,7 @@ def evaluate(run: str, hand: str, checkpoints: list[str], out: str, cfg: EvalCon
         p.sample_cfg = from_dict(SampleConfig, p.settings.get("samples", {}), f"{ck} sample settings")
     objects = _objects(run, cfg.split, cats)
     categories = sorted({o["category"] for o in objects})
-    rows, t0 = {}, time.perf_counter()
+    rows, sheets, t0 = {}, {}, time.perf_counter()
     for p, label in zip(predictors, labels):
         gs, _ = predict_objects(p, objects, cfg, p.sample_cfg, device, progress)
         gpath, rpath = os.path.join(out, f"grasps_{label}.npz"), os.path.join(out, f"verify_{label}.npz")
@@ -159,6 +160,7 @@ def evaluate(run: str, hand: str, checkpoints: list[str], out: str, cfg: EvalCon
         cat = {o["id"]: o["category"] for o in objects}
         cat_of = np.array([cat[gs.meta["objects"][i]["id"]] for i in gs.arrays["object_index"]])
         rows[label] = _rates(categories, {k: np.asarray(res.arrays[k], bool) for k in ("success", "stable", "functional")}, cat_of)
+        sheets[label] = _contact_sheets(out, label, gpath, rpath, categories, cat_of, device)
     if engine:
         ok = {"success": [], "stable": [], "functional": []}
         cat_of = []
@@ -174,10 +176,32 @@ def evaluate(run: str, hand: str, checkpoints: list[str], out: str, cfg: EvalCon
             rows["data engine"] = _rates(categories, {k: np.concatenate(v) for k, v in ok.items()}, np.array(cat_of))
     summary = {"run": os.path.abspath(run), "hand": hand, "split": cfg.split, "protocol": to_dict(cfg),
                "checkpoints": dict(zip(labels, map(os.path.abspath, checkpoints))), "categories": categories,
-               "objects": [o["id"] for o in objects], "commit": _commit(), "rows": rows,
+               "objects": [o["id"] for o in objects], "commit": _commit(), "rows": rows, "sheets": sheets,
                "seconds": round(time.perf_counter() - t0, 2)}
     _write_tables(out, summary)
     return summary
+
+
+def _contact_sheets(out: str, label: str, grasps_path: str, results_path: str, categories: list[str], cat_of: np.ndarray,
+                    device, per_category: int = 8) -> dict:
+    """``sheet_<label>_<category>.png``: pictures of up to ``per_category`` predicted grasps of each
+    category (successes first, then stable ones, then the rest), coloured by their verdict."""
+    from cordex_warp.snapshot import SnapshotConfig, contact_sheet, snapshot, write_png
+    from cordex_warp.verify import VerifyResults
+
+    a = VerifyResults.load(results_path).arrays
+    rank = 2 * np.asarray(a["success"], int) + np.asarray(a["stable"], int)
+    files = {}
+    for c in categories:
+        idx = np.nonzero(cat_of == c)[0]
+        if not len(idx):
+            continue
+        pick = idx[np.argsort(-rank[idx], kind="stable")][:per_category]
+        s = snapshot(grasps_path, results_path, pick.tolist(), SnapshotConfig(views=1), device=device)
+        path = os.path.join(out, f"sheet_{label}_{c}.png")
+        write_png(path, contact_sheet(s.images, min(4, len(s.images)), s.labels))
+        files[c] = os.path.basename(path)
+    return files
 
 
 def _commit() -> str:

@@ -322,7 +322,7 @@ def train(run: str, hand_name: str, out: str, cfg: TrainConfig | None = None, sa
             rows.append(_row(step, "train", terms, _d_error_mm(pred, b.hand_points), _lr(cfg, step - 1), cfg.batch * world / max(dt, 1e-9)))
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{float(total):.4f}")
+                bar.set_postfix(loss=f"{float(total.detach()):.4f}")
         out_of_time = cfg.max_seconds > 0 and time.perf_counter() - t_start >= cfg.max_seconds
         if world > 1:  # every rank stops at the same step
             flag = torch.tensor([float(out_of_time)], device=tdev)
