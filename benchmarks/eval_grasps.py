@@ -35,7 +35,7 @@ from bench_common import git_commit
 
 
 def _oversample(args) -> dict:
-    return {} if args.oversample is None else {"oversample": args.oversample}
+    return {**({} if args.oversample is None else {"oversample": args.oversample}), **json.loads(args.adapt or "{}")}
 
 
 def contacts_for(a, args, folder: str):
@@ -101,7 +101,8 @@ def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None
                             **({"weights": json.loads(args.weights)} if args.weights else {}))).run(n)
     cd = np.nanmax(r["contact_distance"], axis=1)
     ok = grasp_checks(r)  # every designated finger within 2 mm, < 1 mm interpenetration, joints in limits
-    v = Verifier(h, hand_usd, obj_usd, a, 3 * n, VerifyConfig(**({"substeps": args.substeps} if args.substeps else {})), args.device)
+    v = Verifier(h, hand_usd, obj_usd, a, 3 * n, VerifyConfig(**({"substeps": args.substeps} if args.substeps else {}),
+                                                                 **json.loads(args.verify or "{}")), args.device)
     q_open = np.repeat(h.open_pose[None], n, 0)
     # moved away: the palm 5 cm further from the object's centre than in the grasp
     rp = r["root_pos"]
@@ -150,6 +151,8 @@ def main():
     ap.add_argument("--oversample", type=int, default=None, help="default: AdaptConfig's")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--weights", default=None, help='JSON energy weights over the defaults, e.g. \'{"fc": 30}\'')
+    ap.add_argument("--adapt", default=None, help='JSON AdaptConfig settings over the defaults, e.g. \'{"select_touch": 0.002}\'')
+    ap.add_argument("--verify", default=None, help='JSON VerifyConfig settings over the defaults, e.g. \'{"open_clearance": 0.0005}\'')
     ap.add_argument("--object-seed", type=int, default=0, help="generated objects: this seed's stream (0: the default objects)")
     ap.add_argument("--object-index", default="0", help="comma-separated object indices of each category's stream")
     ap.add_argument("--rotate", action="store_true", help="turn each generated object by a random rotation (seeded by its "

@@ -38,7 +38,8 @@ from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_betw
 # verification (benchmarks/NOTES_adapt.md). The prior stays the strongest term near its target.
 # aux 1500 / pen 6000 keep the palm out of a pinched 5 cm box (2 -> 12 of 16 Inspire grasps touch
 # without interpenetrating) but fewer grasps hold (Inspire 62 -> 50 of 216, Shadow 60 -> 36 of 192).
-DEFAULT_WEIGHTS = {"prior": 1.0e5, "stab": 1000.0, "aux": 3000.0, "joint": 10.0, "pen": 3000.0, "spen": 10.0, "fc": 0.0, "pre": 0.0}
+DEFAULT_WEIGHTS = {"prior": 1.0e5, "stab": 1000.0, "aux": 3000.0, "joint": 10.0, "pen": 3000.0, "spen": 10.0, "fc": 0.0, "pre": 0.0,
+                   "touch": 0.0}
 DEFAULT_ALPHA = 2.0e-4  # m^2: a 90 degree normal mismatch costs as much as a 1.4 cm offset
 
 
@@ -81,8 +82,15 @@ class AdaptConfig:
     select_open_penetration: float | None = setting(0.001, min=0, cli=False,
                                                     help="metres: with oversample, the pre-grasp's interpenetration must stay "
                                                          "below this (none: not checked)")
+    # the thumb touching predicts a verified success best of what the adaptation reports (benchmarks/NOTES_adapt.md,
+    # seventh session); measured small set, oversample 2: Inspire 7 -> 7, Shadow 8 -> 9 of 32
+    select_touch: float | None = setting(0.002, min=0, cli=False,
+                                         help="metres: with oversample, after the pre-grasp check prefer grasps whose thumb, "
+                                              "then whose most fingers, touch: a finger touches when its closest contact "
+                                              "candidate is within this of the surface (none: not checked)")
     weights: dict = setting(factory=lambda: dict(DEFAULT_WEIGHTS), cli=False,
-                            help="energy term weights: prior, stab, aux, joint, pen, spen, fc, pre")
+                            help="energy term weights: prior, stab, aux, joint, pen, spen, fc, pre, touch (each per unit "
+                                 "of its term: m^2, m, m, rad, m, m, 1, m, m)")
     fc_palm: float = setting(1.0, min=0, cli=False, help="weight of the palm's centre among the contacts of the force-closure "
                              "term (each finger counts 1)")
     fc_length: float = setting(0.05, min=0, min_exclusive=True, cli=False,
@@ -172,7 +180,7 @@ class Adapter:
                 if f in hand.fingers:
                     self.cand_weight[o, hand.fingers.index(f)] = self.cfg.designated_weight
         self.model = EnergyModel.build(hand, self.hand_arrays, self.objects, pos, nrm, self.weights, self.cfg.alpha, self.cand_weight,
-                                       self.cfg.fc_palm, self.cfg.fc_length, self.cfg.pregrasp_fraction)
+                                       self.cfg.fc_palm, self.cfg.fc_length, self.cfg.pregrasp_fraction, cs, ci)
         dev = self.device
         self.obj_cdf = wp.array(cdf.astype(np.float32), dtype=float, device=dev)
         self.obj_count = wp.array(count, dtype=wp.int32, device=dev)
@@ -274,7 +282,8 @@ class Adapter:
         With ``oversample`` k > 1, k x ``per_object`` grasps are optimised in the same launch and
         ``per_object`` are kept for each object: first those that pass :func:`grasp_checks` (every
         finger with a target touching, no interpenetration, joints in limits), then those whose
-        pre-grasp (:meth:`pregrasp_penetration`) stays clear of the object, then by final energy.
+        pre-grasp (:meth:`pregrasp_penetration`) stays clear of the object, then (with ``select_touch``)
+        those whose thumb touches, then those with the most fingers touching, then by final energy.
         The energy alone is a poor judge of that: a grasp with a finger resting off its target can
         have lower energy than one pressing on it. Costs k times the optimisation."""
         cfg = self.cfg
@@ -287,7 +296,12 @@ class Adapter:
             # then, among those, a pre-grasp inside the object (it throws the object when the hand opens)
             open_bad = np.zeros(len(failed), bool) if cfg.select_open_penetration is None else \
                 ~(res["open_penetration"] < cfg.select_open_penetration)
-            keep = np.concatenate([o_idx[np.lexsort((res["energy"][o_idx], open_bad[o_idx], failed[o_idx]))[:per_object]]
+            # then the thumb off the object, then the number of fingers off it (the thumb opposes the others)
+            off = np.zeros(res["finger_contact"].shape, bool) if cfg.select_touch is None else \
+                ~(res["finger_contact"] < cfg.select_touch)
+            thumb_off = off[:, self.hand.fingers.index("thumb")] if "thumb" in self.hand.fingers else np.zeros(len(off), bool)
+            keys = (res["energy"], off.sum(1), thumb_off, open_bad, failed)  # np.lexsort: the last key first
+            keep = np.concatenate([o_idx[np.lexsort([k[o_idx] for k in keys])[:per_object]]
                                    for o_idx in (np.nonzero(res["object_index"] == o)[0] for o in range(len(self.assets)))])
             return {key: v[keep] for key, v in res.items()}
         return self._optimise(per_object, capture)

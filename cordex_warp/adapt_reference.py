@@ -141,7 +141,7 @@ class TorchEnergy:
 
     def __init__(self, hand, vertices, faces, samples, cand_pos, cand_normal, weights: dict, alpha: float,
                  device="cpu", dtype=torch.float64, cand_weight=None, palm_weight: float = 1.0, fc_length: float = 0.05,
-                 pre_fraction: float = 0.25):
+                 pre_fraction: float = 0.25, touch_start=None, touch_idx=None):
         self.hand, self.device, self.dtype = hand, torch.device(device), dtype
         self.fk = TorchFK(hand, self.device, dtype)
         self.meshes = [TorchMesh(v, f, self.device, dtype) for v, f in zip(vertices, faces)]
@@ -164,6 +164,14 @@ class TorchEnergy:
         self.sl = hand.point_slices
         self.radius = t(hand.points.radius)
         self.pairs = torch.as_tensor(hand.self_collision_pairs + self.sl["sphere"].start, dtype=torch.long, device=self.device)
+        # the touch term's candidates per finger (global point indices); default: every contact candidate
+        F = len(hand.fingers)
+        if touch_start is None or touch_idx is None:
+            base = self.sl["contact"].start
+            self.touch = [base + np.nonzero(hand.contacts.finger == f)[0] for f in range(F)]
+        else:
+            self.touch = [np.asarray(touch_idx)[touch_start[f]:touch_start[f + 1]] for f in range(F)]
+        self.use_touch = float(weights.get("touch", 0.0)) > 0.0
 
     def _per_object(self, grasp_object, pts, fn):
         """Apply a mesh function to points (N, K, 3), grouping grasps by object."""
@@ -217,7 +225,18 @@ class TorchEnergy:
         force = cn.sum(1)
         torque = torch.cross(cx - c[:, None], cn, dim=-1).sum(1)
         fc = (force ** 2).sum(-1) + (torque ** 2).sum(-1) / self.fc_length ** 2
-        return torch.stack([prior, stab, aux, joint, pen, spen, fc, pre], dim=1)
+        touch = torch.zeros_like(stab)
+        if self.use_touch:  # fingers without a target: the distance of their closest candidate (chosen without gradient)
+            for f, idx in enumerate(self.touch):
+                free = ~has[:, f]
+                if not free.any() or not len(idx):
+                    continue
+                pts = x[:, torch.as_tensor(idx, dtype=torch.long, device=self.device)]  # (N, C, 3)
+                with torch.no_grad():
+                    best = self._per_object(grasp_object, pts, TorchMesh.distance).argmin(1)
+                d = self._per_object(grasp_object, pts[ar, best][:, None], TorchMesh.distance)[:, 0]
+                touch = touch + torch.where(free, d, torch.zeros_like(d))
+        return torch.stack([prior, stab, aux, joint, pen, spen, fc, pre, touch], dim=1)
 
     def _pen(self, LR, LP, x, grasp_object):
         """(N,) the penetration term of hands with link poses (LR, LP) and points x: object samples inside

@@ -976,10 +976,12 @@ def _tqdm_steps(**kw):
 @click.option("--out", required=True, help="Grasp set (.npz): on the object when it is known, else in the camera frame.")
 @click.option("--hand", default=None, help="Refuse a checkpoint of another hand.")
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(0), help="Seed of the point picks and latent samples.")
+@click.option("--refine", default=0, show_default=True, type=click.IntRange(0, 100000),
+              help="Refine each grasp with this many iterations of the Adapt energy (needs the object; 0: none).")
 @device_option
 @json_option
 def predict_cmd(checkpoint, observation, object_path, pose, camera, width, height, noise, save_observation, num, out, hand, seed,
-                device, as_json):
+                refine, device, as_json):
     """Predict K grasps from one RGB-D observation (a file, or rendered from --object) and recover them."""
     from .training.predict import Predictor, parse_pose, read_observation, render_observation, write_observation, write_predicted_grasps
 
@@ -997,11 +999,16 @@ def predict_cmd(checkpoint, observation, object_path, pose, camera, width, heigh
         if save_observation:
             write_observation(save_observation, obs)
     res = predictor(obs, num, seed)
-    gs, frame = write_predicted_grasps(out, predictor, res, obs, object_path)
+    from .training.refine import RefineConfig
+
+    t0 = time.perf_counter()
+    gs, frame = write_predicted_grasps(out, predictor, res, obs, object_path, RefineConfig(iterations=refine) if refine else None, device)
+    t_write = time.perf_counter() - t0
     s = {"out": out, "grasps": len(gs), "hand": predictor.hand.name, "frame": frame, "checkpoint_step": predictor.step,
          "residual_mm": float(np.median(res["residual_mm"])), "fit_mm": float(np.median(res["fit_mm"])),
          "seconds": round(res["seconds"], 4), "seconds_model": round(res["seconds_model"], 4),
-         "seconds_recovery": round(res["seconds_recovery"], 4), "device": str(predictor.device)}
+         "seconds_recovery": round(res["seconds_recovery"], 4), "device": str(predictor.device), "refine": refine,
+         "seconds_refine_and_write": round(t_write, 4)}
     where = f"on {os.path.basename(gs.meta['objects'][0]['path'])}" if frame == "object" else "in the camera frame (no object)"
     _emit(as_json, s, f"predicted {s['grasps']} {s['hand']} grasps {where} into {out} in {s['seconds']:.3f} s on {s['device']} "
                       f"(model {s['seconds_model']:.3f} s, recovery {s['seconds_recovery']:.3f} s); median IK residual "

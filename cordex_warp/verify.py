@@ -19,7 +19,8 @@ set's grasps in object order (:func:`verify_grasp_set`), or whole objects packed
 Protocol (defaults: D(R,O)'s Isaac Gym check, see ``../shared/REFERENCE.md``): joints PD-driven
 (ke 1000, kd 200), friction 3; start 25 % opened towards the hand's open pose, close for 100 steps
 towards a target 15 % past the grasp (away from the open pose), both along the closing joints only
-(those with a non-zero closing direction: abduction and thumb rotation stay at the grasp's values); then a force of 0.5 x object mass
+(those with a non-zero closing direction: abduction and thumb rotation stay at the grasp's values; with
+``open_clearance``, off by default, each finger opens only as far as it stays out of the object); then a force of 0.5 x object mass
 (N) on the object's centre of mass along +x, +y, +z, -x, -y, -z of the object's frame, 100 steps
 each; dt 1/100 with 2 substeps; MuJoCo's impratio 20 (its default, 1, lets held objects slip
 out of grasps that D(R,O)'s PhysX check would keep). Stable if the object's displacement from its pose after closing
@@ -123,6 +124,15 @@ class VerifyConfig:
     close_steps: int = setting(100, min=1, help="steps to close the hand")
     push_steps: int = setting(100, min=1, help="steps per push direction")
     open_fraction: float = setting(0.25, min=0, max=1, cli=False, help="start this far from the grasp towards the open pose")
+    # D(R,O) opens every closing joint by open_fraction; a finger whose back then enters the object
+    # throws it before anything closes (benchmarks/NOTES_verify.md). With a clearance each finger opens
+    # only as far as it stays out of the object (on a grid of open_steps fractions up to open_fraction)
+    open_clearance: float | None = setting(None, min=0, cli=False,
+                                           help="m: each finger's closing joints open (up to open_fraction) only as far as "
+                                                "its primitives stay within this of their interpenetration at the grasp, on "
+                                                "every step of the way (none: every closing joint opens open_fraction, as D(R,O))")
+    open_steps: int = setting(8, min=1, cli=False, help="with open_clearance: the opening is tried at open_fraction x k / "
+                              "open_steps, k = 1 .. open_steps (each a forward-kinematics and depth pass)")
     squeeze_fraction: float = setting(0.15, min=0, max=1, cli=False, help="drive target this far past the grasp, away from the open pose")
     force_scale: float = setting(0.5, min=0, help="push force in N per kg of object mass")
     max_displacement: float = setting(0.02, min=0, min_exclusive=True, help="stability threshold, m")
@@ -428,6 +438,78 @@ class MixedVerifier:
                 "kind": ga["kind"], "pose": ga["pose"], "size": ga["size"],
                 "group": wp.array(np.array(group, np.int32), dtype=wp.int32, device=dev), "num_groups": len(h.fingers)}
 
+    def _opening_groups(self) -> tuple[np.ndarray, np.ndarray, dict]:
+        """The hand's closing chains: closing actuators that move a common primitive are one chain (a
+        finger). Returns (dof,) chain of each actuator (-1: not closing), (geom,) chain of each
+        primitive (-1: moved by no closing actuator, e.g. the palm), and the device geom table
+        grouped by chain for :func:`~cordex_warp.kernels.verify_worlds.world_group_depth`."""
+        from .adapt import _geom_moved_by
+
+        h = self.hand
+        moved = _geom_moved_by(h) * (h.close_direction != 0)[None]  # (geom, actuator)
+        chain = -np.ones(h.dof, np.int64)
+        closing = np.nonzero(h.close_direction)[0].tolist()
+        parent = {a: a for a in closing}
+
+        def root(a):
+            while parent[a] != a:
+                a = parent[a]
+            return a
+
+        for g in range(len(h.geoms)):
+            acts = np.nonzero(moved[g])[0].tolist()
+            for a in acts[1:]:
+                parent[root(a)] = root(acts[0])
+        roots = sorted({root(a) for a in closing})
+        for a in closing:
+            chain[a] = roots.index(root(a))
+        geom_chain = np.array([chain[np.nonzero(moved[g])[0][0]] if moved[g].any() else -1 for g in range(len(h.geoms))], np.int32)
+        geoms = dict(self._geoms, group=wp.array(geom_chain, dtype=wp.int32, device=self.device), num_groups=len(roots))
+        return chain, geom_chain, geoms
+
+    def _group_depth(self, rp, rq, q_full, geoms) -> np.ndarray:
+        """(world, chain) interpenetration, both ways, of each closing chain's primitives with the object."""
+        import newton
+
+        from .kernels.verify_worlds import world_group_depth
+
+        Q = self._world_q(rp, rq, q_full)
+        self.scratch.joint_q.assign(Q.reshape(-1).astype(np.float32))
+        newton.eval_fk(self.model, self.scratch.joint_q, self.scratch.joint_qd, self.scratch)
+        return world_group_depth(self._mesh_ids, geoms, self._samples, self._world_object, self.tables.bodies_per_world,
+                                 self.tables.object_body, self.scratch.body_q, SET_SURFACE)
+
+    def _start_opening(self, rp, rq, qa, q_open) -> np.ndarray:
+        """(world, dof) how far each joint opens from the grasp ``qa`` towards ``q_open`` at the start:
+        ``open_fraction`` everywhere (D(R,O)), or with ``open_clearance`` per closing chain the largest of
+        ``open_fraction x k / open_steps`` (k = 0 .. open_steps) at which, and at every smaller one, the
+        chain's primitives are no deeper in the object than at the grasp plus ``open_clearance``. The chains
+        are opened together at each trial fraction; they move disjoint primitives, so each chain's depth
+        does not depend on the others' opening."""
+        cfg, h = self.cfg, self.hand
+        W = len(qa)
+        if cfg.open_clearance is None or cfg.open_fraction <= 0:
+            return np.full((W, h.dof), cfg.open_fraction)
+        if not hasattr(self, "_chains"):
+            self._chains = self._opening_groups()
+        chain, _, geoms = self._chains
+        G = geoms["num_groups"]
+        if G == 0:
+            return np.full((W, h.dof), cfg.open_fraction)
+        fr = cfg.open_fraction * np.arange(cfg.open_steps + 1) / cfg.open_steps
+        allowed = self._group_depth(rp, rq, h.full_q(qa), geoms) + cfg.open_clearance
+        best = np.zeros((W, G), np.int64)  # the largest step so far with every step up to it clear
+        clear = np.ones((W, G), bool)
+        for k in range(1, len(fr)):
+            d = self._group_depth(rp, rq, h.full_q(np.clip(qa + fr[k] * (q_open - qa), h.lower, h.upper)), geoms)
+            clear &= d <= allowed
+            best = np.where(clear, k, best)
+        out = np.zeros((W, h.dof))
+        for a in range(h.dof):
+            if chain[a] >= 0:
+                out[:, a] = fr[best[:, chain[a]]]
+        return out
+
     # ---------------------------------------------------------------- stepping
     def _step(self):
         from .kernels.proximity import push_forces
@@ -514,9 +596,10 @@ class MixedVerifier:
         closing = (h.close_direction != 0).astype(np.float64)
         q_open = h.open_pose[None] * closing + qa * (1.0 - closing)
         q_grasp = h.full_q(qa)
-        q_start = h.full_q(np.clip(qa + cfg.open_fraction * (q_open - qa), h.lower, h.upper))
-        q_target = h.full_q(np.clip(qa + cfg.squeeze_fraction * (qa - q_open), h.lower, h.upper))
         m, s0 = self.model, self.states[0]
+        opening = self._start_opening(rp, rq, qa, q_open)  # (W, dof) per joint: how far it opens
+        q_start = h.full_q(np.clip(qa + opening * (q_open - qa), h.lower, h.upper))
+        q_target = h.full_q(np.clip(qa + cfg.squeeze_fraction * (qa - q_open), h.lower, h.upper))
 
         # initial penetration at the grasp as given
         Qg = self._world_q(rp, rq, q_grasp)
@@ -584,8 +667,9 @@ class MixedVerifier:
             disp = np.stack([disp[idx + c, c] for c in range(self.num_dirs)], 1)
             rot = np.stack([rot[idx + c, c] for c in range(self.num_dirs)], 1)
             avoid_d = avoid_d.reshape(self.num_grasps, rep).min(1)
-            finger_d, pen = finger_d[idx], pen[idx]
+            finger_d, pen, opening = finger_d[idx], pen[idx], opening[idx]
         out = self._judge(self.grasp_object[:n], disp[:n], rot[:n], pen[:n], finger_d[:n], avoid_d[:n])
+        out["start_opening"] = opening[:n]  # (n, dof): the fraction each joint started opened (not saved)
         if rec_worlds:
             out["recordings"] = {w // rep: self._recording(np.array(frames[w]), rp[w], rq[w]) for w in rec_worlds}
         return out

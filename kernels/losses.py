@@ -26,7 +26,12 @@ All terms are per grasp, written into ``terms[n, t]`` (see ``TERMS``) and differ
 * ``pre``    the ``pen`` term of the pre-grasp: the same hand with its closing joints opened a fraction
   (``pre_fraction``) of the way towards the open pose, where the verifier starts closing from: a
   finger whose back enters the object as it opens throws the object at the start of the simulation.
-  Skipped (zero) when its weight is zero.
+  Skipped (zero) when its weight is zero;
+* ``touch``  sum over the fingers without a target of the distance to the nearest object surface point of
+  the finger's closest contact candidate (its middle and distal links' candidates; the closest one is
+  chosen on the detached copy, then its distance is differentiable): every free finger (the thumb on a
+  drill, say) pulled onto the object by the point that touches first, where ``stab`` pulls the finger's
+  resolved point, a random candidate. Skipped (zero) when its weight is zero.
 
 The total is ``sum_t weight_t * terms[n, t]``. The plain reference is
 :mod:`cordex_warp.adapt_reference` (torch).
@@ -41,8 +46,8 @@ import warp as wp
 
 from .fk import FKData, HandArrays, forward_kinematics
 
-TERMS = ("prior", "stab", "aux", "joint", "pen", "spen", "fc", "pre")
-T_PRIOR, T_STAB, T_AUX, T_JOINT, T_PEN, T_SPEN, T_FC, T_PRE = range(8)
+TERMS = ("prior", "stab", "aux", "joint", "pen", "spen", "fc", "pre", "touch")
+T_PRIOR, T_STAB, T_AUX, T_JOINT, T_PEN, T_SPEN, T_FC, T_PRE, T_TOUCH = range(9)
 GEOM_CAPSULE, GEOM_BOX, GEOM_SPHERE, GEOM_CYLINDER = 0, 1, 2, 3
 GEOM_KINDS = {"capsule": GEOM_CAPSULE, "box": GEOM_BOX, "sphere": GEOM_SPHERE, "cylinder": GEOM_CYLINDER}
 MAX_QUERY = 1.0e3  # metres: closest-point queries always find the surface
@@ -386,6 +391,49 @@ def _pregrasp_q(
 
 
 @wp.kernel
+def _touch_select(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),
+    cand_start: wp.array(dtype=wp.int32),  # per finger, its range in cand_idx
+    cand_idx: wp.array(dtype=wp.int32),  # hand point indices of the fingers' contact candidates
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    obj_sel: wp.array2d(dtype=wp.int32),
+    point_pos_detached: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    touch_sel: wp.array2d(dtype=wp.int32),  # (grasp, finger) the closest candidate's point index, -1: none
+):
+    n, f = wp.tid()
+    best_i = int(-1)
+    if obj_sel[n, f] < 0:  # a finger without a target
+        mesh = mesh_ids[grasp_object[n]]
+        best = float(MAX_QUERY)
+        for i in range(cand_start[f], cand_start[f + 1]):
+            d = surface_distance(mesh, point_pos_detached[n, cand_idx[i]])
+            if d < best:
+                best = d
+                best_i = cand_idx[i]
+    touch_sel[n, f] = best_i
+
+
+@wp.kernel
+def _touch_terms(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    touch_sel: wp.array2d(dtype=wp.int32),
+    point_pos: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    terms: wp.array2d(dtype=float),
+):
+    n, f = wp.tid()
+    p = touch_sel[n, f]
+    if p >= 0:
+        wp.atomic_add(terms, n, T_TOUCH, surface_distance(mesh_ids[grasp_object[n]], point_pos[n, p]))
+
+
+@wp.kernel
 def _detach_transforms(src: wp.array2d(dtype=wp.transform), dst: wp.array2d(dtype=wp.transform)):
     i, j = wp.tid()
     dst[i, j] = src[i, j]
@@ -463,12 +511,25 @@ class EnergyModel:
     palm_point: int = 0  # global point index of the palm's contact in the force-closure term
     palm_weight: float = 1.0
     fc_length: float = 0.05  # m: torques in the force-closure term are divided by this
+    touch_start: wp.array = None  # (F + 1,) per finger, its range in touch_idx (the touch term's candidates)
+    touch_idx: wp.array = None  # hand point indices of the fingers' contact candidates
+    use_touch: bool = False  # the touch term has a non-zero weight
 
     @staticmethod
     def build(hand_model, hand: HandArrays, objects, cand_pos: np.ndarray, cand_normal: np.ndarray,
               weights: dict, alpha: float, cand_weight: np.ndarray | None = None, palm_weight: float = 1.0,
-              fc_length: float = 0.05, pre_fraction: float = 0.25) -> "EnergyModel":
+              fc_length: float = 0.05, pre_fraction: float = 0.25, touch_start: np.ndarray | None = None,
+              touch_idx: np.ndarray | None = None) -> "EnergyModel":
+        """``touch_start``, ``touch_idx``: the fingers' contact candidates for the touch term (finger f's are
+        ``touch_idx[touch_start[f]:touch_start[f + 1]]``, global point indices); default: every contact
+        candidate of each finger."""
         dev = hand.device
+        if touch_start is None or touch_idx is None:
+            sl = hand_model.point_slices["contact"]
+            touch_idx = np.concatenate([sl.start + np.nonzero(hand_model.contacts.finger == f)[0]
+                                        for f in range(len(hand_model.fingers))])
+            touch_start = np.concatenate([[0], np.cumsum([(hand_model.contacts.finger == f).sum()
+                                                          for f in range(len(hand_model.fingers))])])
         ga = geom_arrays(hand_model.geoms, dev)
         sl_aux, sl_sph = hand.point_slices["aux"], hand.point_slices["sphere"]
         pairs = hand_model.self_collision_pairs + sl_sph.start
@@ -489,6 +550,9 @@ class EnergyModel:
             open_pose=wp.array(hand_model.open_pose.astype(np.float32), dtype=float, device=dev),
             close_mask=wp.array((hand_model.close_direction != 0).astype(np.float32), dtype=float, device=dev),
             pre_fraction=float(pre_fraction), use_pre=float(weights.get("pre", 0.0)) > 0.0,
+            touch_start=wp.array(np.asarray(touch_start, np.int32), dtype=wp.int32, device=dev),
+            touch_idx=wp.array(np.asarray(touch_idx, np.int32), dtype=wp.int32, device=dev),
+            use_touch=float(weights.get("touch", 0.0)) > 0.0,
         )
 
 
@@ -514,6 +578,7 @@ class EnergyData:
     pre_point_detached: wp.array | None = None
     pre_sphere_sign: wp.array | None = None
     pre_sample_hits: wp.array | None = None
+    touch_sel: wp.array | None = None  # (N, F) the touch term's candidate per finger (point index, -1: none)
 
     @staticmethod
     def zeros(m: EnergyModel, n: int, requires_grad: bool = True) -> "EnergyData":
@@ -541,6 +606,7 @@ class EnergyData:
             fc_x=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
             fc_f=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
             fc_t=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
+            touch_sel=wp.full((n, m.num_fingers), -1, dtype=wp.int32, device=dev),
             **pre,
         )
 
@@ -619,6 +685,11 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
         wp.launch(_detach_vec3, dim=p.point_pos.shape, inputs=[p.point_pos], outputs=[d.pre_point_detached], device=dev,
                   record_tape=False)
         _penetration(m, d, p, d.pre_link_detached, d.pre_point_detached, d.pre_sphere_sign, d.pre_sample_hits, T_PRE)
+    if m.use_touch:  # every finger without a target by its closest candidate
+        wp.launch(_touch_select, dim=(n, m.num_fingers), inputs=[o.mesh_ids, m.touch_start, m.touch_idx, d.grasp_object, d.obj_sel,
+                  d.point_pos_detached], outputs=[d.touch_sel], device=dev, record_tape=False)  # no adjoint: detached
+        wp.launch(_touch_terms, dim=(n, m.num_fingers), inputs=[o.mesh_ids, d.grasp_object, d.touch_sel, d.fk.point_pos],
+                  outputs=[d.terms], device=dev)
     nc = m.num_fingers + 1  # the fingers and the palm
     fc = (m.num_fingers, m.palm_point, m.palm_weight)
     for a in (d.fc_x, d.fc_f, d.fc_t):

@@ -12,6 +12,7 @@ indexes the objects' sample ranges (``sample_start``: object ``o``'s samples are
 
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
 from .losses import signed_distance
@@ -109,3 +110,49 @@ def world_hand_in_object_depth(mesh_ids, world_object, geoms: dict, bodies_per_w
               inputs=[mesh_ids, world_object, geoms["body"], geoms["kind"], geoms["pose"], geoms["size"], bodies_per_world,
                       object_body, body_q], outputs=[depth], device=dev)
     return depth
+
+
+
+@wp.kernel
+def _world_group_hand_in_object_depth(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),  # (objects,) each object's mesh (object frame, winding-number support)
+    world_object: wp.array(dtype=wp.int32),  # (world,) the object of each world
+    geom_body: wp.array(dtype=wp.int32),  # body index within a world
+    geom_kind: wp.array(dtype=wp.int32),
+    geom_pose: wp.array(dtype=wp.transform),  # in the body frame
+    geom_size: wp.array(dtype=wp.vec3),
+    geom_group: wp.array(dtype=wp.int32),  # group of the geom, -1 for none
+    bodies_per_world: int,
+    object_body: int,
+    # Data in:
+    body_q: wp.array(dtype=wp.transform),
+    # Data out:
+    depth: wp.array2d(dtype=float),  # (world, group), initialised to 0
+):
+    w, g, k = wp.tid()
+    grp = geom_group[g]
+    if grp < 0:
+        return
+    base = w * bodies_per_world
+    p, r = primitive_core_point(geom_kind[g], geom_size[g], k)
+    x = wp.transform_point(wp.transform_multiply(body_q[base + geom_body[g]], geom_pose[g]), p)
+    xo = wp.transform_point(wp.transform_inverse(body_q[base + object_body]), x)
+    wp.atomic_max(depth, w, grp, r - signed_distance(mesh_ids[world_object[w]], xo))
+
+
+def world_group_depth(mesh_ids, geoms: dict, samples: dict, world_object, bodies_per_world: int, object_body: int, body_q,
+                      surface_set: int):
+    """(world, group) deepest interpenetration, both ways, of each group of hand primitives (``geoms["group"]``,
+    ``geoms["num_groups"]`` groups; -1: in none) with each world's object (0 if none): the deepest
+    object surface sample (set ``surface_set``) inside one of the group's primitives, and the deepest
+    core point of one of them inside the object mesh (as :func:`world_hand_in_object_depth`, per group)."""
+    dev = body_q.device
+    num_worlds = world_object.shape[0]
+    G = geoms["num_groups"]
+    inside = world_region_proximity(geoms, samples, world_object, bodies_per_world, object_body, body_q, surface_set + 1)
+    depth = wp.zeros((num_worlds, max(G, 1)), dtype=float, device=dev)
+    wp.launch(_world_group_hand_in_object_depth, dim=(num_worlds, geoms["body"].shape[0], CORE_POINTS),
+              inputs=[mesh_ids, world_object, geoms["body"], geoms["kind"], geoms["pose"], geoms["size"], geoms["group"],
+                      bodies_per_world, object_body, body_q], outputs=[depth], device=dev)
+    return np.maximum(np.maximum(-inside.numpy()[:, surface_set, :G], depth.numpy()[:, :G]), 0.0)

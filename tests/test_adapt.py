@@ -56,14 +56,15 @@ def _torch(ad):
     o = ad.objects
     return TorchEnergy(ad.hand, o.vertices, o.faces, o.samples.numpy(), ad.cand_host[0], ad.cand_host[1], ad.weights, ad.cfg.alpha,
                        cand_weight=ad.cand_weight, palm_weight=ad.cfg.fc_palm, fc_length=ad.cfg.fc_length,
-                       pre_fraction=ad.cfg.pregrasp_fraction)
+                       pre_fraction=ad.cfg.pregrasp_fraction, touch_start=ad._cand_start_host, touch_idx=ad._cand_idx_host)
 
 
 @pytest.mark.parametrize("name,designated_weight", [("inspire", 1.0), ("shadow", 1.0), ("inspire", 4.0)])
 def test_energy_and_gradients_match_torch_reference(hands, drill, name, designated_weight, device):
     spray = generate_object("spray_bottle", 0, 1)
     ad = Adapter(hands[name], [drill, spray], [from_regions(drill), from_regions(spray)], device,
-                 AdaptConfig(num_samples=256, seed=3, designated_weight=designated_weight, weights={"fc": 300.0, "pre": 3000.0}, fc_palm=1.5))
+                 AdaptConfig(num_samples=256, seed=3, designated_weight=designated_weight,
+                             weights={"fc": 300.0, "pre": 3000.0, "touch": 1000.0}, fc_palm=1.5))
     assert ad.cand_weight.max() == designated_weight and ad.cand_weight.min() == 1.0
     obj, rp, rq, q, hs, osel = _state(ad, 3)
     # off the joint limits, where the limit term and the pre-grasp's clamp have kinks (no single gradient)
@@ -77,6 +78,7 @@ def test_energy_and_gradients_match_torch_reference(hands, drill, name, designat
     tt = tt.detach().numpy()
     assert (terms[:, TERMS.index("pen")] > 0).any() and (terms[:, TERMS.index("prior")] > 0).all()
     assert (terms[:, TERMS.index("fc")] > 0).all() and (terms[:, TERMS.index("pre")] > 0).any()
+    assert (terms[:, TERMS.index("touch")] > 0).all()  # the drill's and the spray bottle's free fingers
     scale = np.abs(tt).max(0) + 1e-9
     assert np.all(np.abs(terms - tt) <= 1e-4 * scale + 1e-7)
     np.testing.assert_allclose(total, ref.total(torch.tensor(tt)).numpy(), rtol=1e-4)
@@ -386,7 +388,7 @@ def test_oversampling_keeps_the_grasps_that_touch_without_penetrating_then_the_l
     h = hands["inspire"]
     objs = [box_asset(), cylinder_asset()]
     sets = [pinch_contacts(), from_regions(objs[1])]
-    cfg = lambda k: AdaptConfig(num_samples=128, iterations=8, seed=4, oversample=k)  # noqa: E731
+    cfg = lambda k: AdaptConfig(num_samples=128, iterations=8, seed=4, oversample=k, select_touch=None)  # noqa: E731
     full = Adapter(h, objs, sets, device, cfg(1)).run(6)  # the same optimisation, all of it
     cd = np.nanmax(full["contact_distance"], axis=1)
     good = (cd < 0.002) & (full["penetration"] < 0.001) & (full["joint_violation"] <= 1e-6)
@@ -404,6 +406,33 @@ def test_oversampling_keeps_the_grasps_that_touch_without_penetrating_then_the_l
             np.testing.assert_array_equal(mine, theirs)
         else:
             np.testing.assert_allclose(mine, theirs, rtol=1e-4)
+
+
+def test_oversampling_prefers_grasps_whose_thumb_and_fingers_touch(hands, device, on_cpu):
+    h = hands["inspire"]
+    objs = [box_asset(), cylinder_asset()]
+    sets = [pinch_contacts(), from_regions(objs[1])]
+    cfg = lambda k: AdaptConfig(num_samples=128, iterations=8, seed=1, oversample=k)  # noqa: E731
+    full = Adapter(h, objs, sets, device, cfg(1)).run(8)  # the same optimisation, all of it
+    kept = Adapter(h, objs, sets, device, cfg(2)).run(4)  # the default select_touch: 2 mm
+    cd = np.nanmax(full["contact_distance"], axis=1)
+    good = (cd < 0.002) & (full["penetration"] < 0.001) & (full["joint_violation"] <= 1e-6)
+    open_ok = full["open_penetration"] < 0.001
+    off = ~(full["finger_contact"] < 0.002)
+    thumb = h.fingers.index("thumb")
+    changed = []
+    for o in range(2):
+        i = np.nonzero(full["object_index"] == o)[0]
+        # the checks, the pre-grasp, then the thumb touching, then the fewest fingers off, then the energy
+        order = sorted(i, key=lambda j: (not good[j], not open_ok[j], bool(off[j, thumb]), int(off[j].sum()), full["energy"][j]))[:4]
+        changed.append(set(order) != set(sorted(i, key=lambda j: (not good[j], not open_ok[j], full["energy"][j]))[:4]))
+        mine, theirs = np.sort(kept["energy"][kept["object_index"] == o]), np.sort(full["energy"][order])
+        if on_cpu:
+            np.testing.assert_array_equal(mine, theirs)
+        else:
+            np.testing.assert_allclose(mine, theirs, rtol=1e-4)
+    # on the CPU (this seed, bit for bit) the touch preference keeps other grasps than the checks and the energy alone
+    assert any(changed) or not on_cpu
 
 
 def test_reported_interpenetration_matches_the_analytic_depth_of_every_primitive(hands, device):

@@ -326,3 +326,30 @@ def test_torchrun_trains_one_model_over_several_processes(run, tmp_path):
     s = json.loads(r.stdout)  # one summary: rank 0's
     assert s["world_size"] == 2 and s["step"] == 2
     assert json.load(open(os.path.join(out, "train.json")))["world_size"] == 2
+
+
+def test_refinement_brings_perturbed_grasps_back_onto_the_object(run, hand, device):
+    from cordex_warp.grasps import GraspSet
+    from cordex_warp.scenes.object_usd import read_object_usd
+    from cordex_warp.training.refine import RefineConfig, refine_grasps
+
+    a = GraspSet.load(os.path.join(run, "grasps", "inspire", "drill_s0_0000.npz")).arrays
+    asset = read_object_usd(os.path.join(run, "objects", "drill", "drill_s0_0000.usda"))
+    mesh = trimesh.Trimesh(asset.vertices, asset.faces, process=False)
+    rng = np.random.default_rng(0)
+    rp = a["root_pos"] + rng.normal(0, 0.008, a["root_pos"].shape)  # a prediction some millimetres off
+    q = hand.clamp(a["q"] + rng.normal(0, 0.15, a["q"].shape))
+    sl = hand.point_slices["contact"]
+
+    def finger_gap(rp, rq, q):  # per grasp and finger: its contact candidate nearest to the surface (an independent measure)
+        pts, _ = hand.points_numpy(rp, rq, q)
+        d = np.abs(trimesh.proximity.signed_distance(mesh, pts[:, sl].reshape(-1, 3))).reshape(len(q), -1)
+        fin = hand.points.finger[sl]
+        return np.stack([d[:, fin == f].min(1) for f in range(len(hand.fingers))], 1)
+
+    before = finger_gap(rp, a["root_quat"], q)
+    r = refine_grasps(hand, asset, rp, a["root_quat"], q, RefineConfig(iterations=60), device)
+    after = finger_gap(r["root_pos"], r["root_quat"], r["q"])
+    assert np.median(after) < min(0.002, 0.5 * np.median(before)), (np.median(before), np.median(after))
+    assert np.median(r["penetration"]) < 0.002
+    assert np.all(r["q"] >= hand.lower - 1e-9) and np.all(r["q"] <= hand.upper + 1e-9)

@@ -118,6 +118,62 @@ def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands
     assert r["penetration"][2] == 0.0 and r["penetration"][0] < 0.01
 
 
+# the Inspire's fingers curled (1.2 rad) with the bar just in front of their tips: opening them 25 % swings the
+# index and middle tips into the bar (found by a search with hand_box_clearance), the hand otherwise clear of it
+CURLED_BAR_CENTRE = np.array([-0.0097, -0.0645, 0.1242])
+
+
+def _curled_grasp(h):
+    q = h.open_pose.copy()
+    q[:4], q[4], q[5] = 1.2, 1.3, 0.0
+    return -CURLED_BAR_CENTRE, np.array([1.0, 0, 0, 0]), q
+
+
+def _chain_links(h, a):
+    return {i for i in range(h.num_links) if h.link_joint[i] >= 0 and h.joint_src[h.link_joint[i]] == a}
+
+
+def test_with_an_open_clearance_each_finger_opens_only_as_far_as_it_stays_out_of_the_object(hands, exported, bar, device):
+    from cordex_warp.verify import Verifier, VerifyConfig
+
+    h = hands["inspire"]
+    rp0, rq0, q0 = _curled_grasp(h)
+    assert 0.0 < hand_box_clearance(h, rp0, rq0, q0) < 0.003  # the curled hand touches nothing
+    rp1, rq1, q1 = closing_grasp(h)
+    rp, rq, q = np.stack([rp0, rp1, rp1]), np.stack([rq0, rq1, rq1]), np.stack([q0, q1, h.open_pose])
+    closing = np.nonzero(h.close_direction)[0]
+    q_open = np.where(h.close_direction != 0, h.open_pose, q)
+    default = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 3, VerifyConfig(**SHORT), device).run(rp, rq, q)
+    np.testing.assert_array_equal(default["start_opening"][:, closing], 0.25)  # D(R,O): every closing joint 25 %
+    # ... which drives the curled index into the bar
+    opened = np.clip(q0 + 0.25 * (q_open[0] - q0), h.lower, h.upper)
+    assert hand_box_clearance(h, rp0, rq0, opened, _chain_links(h, 0)) < -0.005
+    cfg = VerifyConfig(open_clearance=0.0005, **SHORT)
+    assert cfg.to_dict()["open_clearance"] == 0.0005  # recorded in every results file's protocol
+    r = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 3, cfg, device).run(rp, rq, q)
+    f = r["start_opening"]
+    assert f[0, 0] < 0.25 and f[0, 1] < 0.25  # the curled index and middle open less
+    np.testing.assert_array_equal(f[1:, closing], 0.25)  # fingers that open away from the bar open fully
+    assert np.all(f[:, h.close_direction == 0] == 0.0)
+    for i in range(3):  # at its start every finger is (analytically) no deeper in the bar than at the grasp
+        start = np.clip(q[i] + f[i] * (q_open[i] - q[i]), h.lower, h.upper)
+        for a in closing:
+            links = _chain_links(h, a)
+            at_grasp = hand_box_clearance(h, rp[i], rq[i], q[i], links)
+            assert hand_box_clearance(h, rp[i], rq[i], start, links) > min(at_grasp, 0.0) - 0.0005 - 0.0005, (i, a)
+    # the verdicts the clamp does not touch: same initial penetration, and the opened hand still starts open
+    np.testing.assert_array_equal(r["penetration"], default["penetration"])
+
+
+def test_opened_and_moved_away_controls_fail_with_an_open_clearance(hands, exported, bar, device):
+    from cordex_warp.verify import Verifier, VerifyConfig
+
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    r = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 3, VerifyConfig(open_clearance=0.0005), device).run(rp, rq, q)
+    assert r["success"].tolist() == [True, False, False], r["failure"]
+
+
 def count_graph_replays(monkeypatch) -> list:
     """Records every ``wp.capture_launch`` (one replay of a captured graph) from here to the test's end."""
     import warp as wp

@@ -40,6 +40,7 @@ class EvalConfig:
     poses: int = setting(4, min=1, max=10000, help="observations (random object pose and camera) per object")
     grasps: int = setting(8, min=1, max=10000, help="grasps predicted per observation")
     seed: int = setting(0, min=0, help="seed of the poses, cameras, point picks and latent samples")
+    refine: int = setting(0, min=0, max=100000, help="Adapt-energy refinement iterations of every predicted grasp (0: none)")
 
     def __post_init__(self):
         validate(self)
@@ -77,8 +78,9 @@ def predict_objects(predictor, objects: list[dict], cfg: EvalConfig, sample_cfg,
     from cordex_warp.render import DepthNoise, Renderer, cube_views
     from cordex_warp.scenes.object_usd import read_object_usd
 
-    from .predict import to_object_frame
+    from .predict import refined, to_object_frame
     from .recovery import recovered_grasp_set
+    from .refine import RefineConfig
 
     assets = [read_object_usd(o["path"]) for o in objects]
     renderer = Renderer(assets, device)
@@ -97,6 +99,8 @@ def predict_objects(predictor, objects: list[dict], cfg: EvalConfig, sample_cfg,
                 continue  # the object left the image (rare at these distances): no observation
             res = predictor(obs, cfg.grasps, seed=cfg.seed * 100003 + k)
             res = to_object_frame(res, views.cam_pose[v], views.instances[v][0][1])
+            if cfg.refine:
+                res = refined(predictor, res, a, RefineConfig(iterations=cfg.refine), device, seed=k)
             sets.append(recovered_grasp_set(predictor.hand, res, o["path"], predictor.recovery.cfg, asset=a))
             obs_index += [k] * cfg.grasps
             k += 1

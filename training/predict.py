@@ -31,6 +31,7 @@ import time
 import numpy as np
 import torch
 
+from cordex_warp.config import to_dict
 from cordex_warp.errors import CordexError
 
 OBS_KEYS = ("depth", "rgb", "mask", "intrinsics")
@@ -202,9 +203,19 @@ def to_object_frame(res: dict, cam_pose: np.ndarray, object_pose: np.ndarray) ->
     return dict(res, root_pos=rp, root_quat=rq)
 
 
-def write_predicted_grasps(path: str, predictor: Predictor, res: dict, obs: dict, object_path: str | None = None):
+def refined(predictor: Predictor, res: dict, asset, refine, device=None, seed: int = 0) -> dict:
+    """Object-frame recovered grasps ``res`` refined with the Adapt energy (:mod:`.refine`)."""
+    from .refine import refine_grasps
+
+    r = refine_grasps(predictor.hand, asset, res["root_pos"], res["root_quat"], res["q"], refine, device, seed)
+    return dict(res, root_pos=r["root_pos"], root_quat=r["root_quat"], q=predictor.hand.clamp(r["q"]))
+
+
+def write_predicted_grasps(path: str, predictor: Predictor, res: dict, obs: dict, object_path: str | None = None, refine=None,
+                           device=None):
     """Write recovered grasps: a grasp set on the object (object frame) when the object and both
-    poses are known, else a camera-frame grasp set without an object. Returns (GraspSet, frame)."""
+    poses are known, else a camera-frame grasp set without an object; with ``refine`` (a
+    :class:`~.refine.RefineConfig`, object known) refined first. Returns (GraspSet, frame)."""
     from cordex_warp.errors import check_output
     from cordex_warp.grasps import pose_grasp_set
 
@@ -215,9 +226,19 @@ def write_predicted_grasps(path: str, predictor: Predictor, res: dict, obs: dict
     if obj:
         if obs.get("cam_pose") is None or obs.get("object_pose") is None:
             raise CordexError("--object", "the observation has no cam_pose and object_pose: the grasps cannot be placed on the object")
-        gs = recovered_grasp_set(predictor.hand, to_object_frame(res, obs["cam_pose"], obs["object_pose"]), obj, predictor.recovery.cfg)
+        from cordex_warp.scenes.object_usd import read_object_usd
+
+        asset = read_object_usd(obj)
+        res = to_object_frame(res, obs["cam_pose"], obs["object_pose"])
+        if refine is not None:
+            res = refined(predictor, res, asset, refine, device)
+        gs = recovered_grasp_set(predictor.hand, res, obj, predictor.recovery.cfg, asset=asset)
+        if refine is not None:
+            gs.meta["refine"] = to_dict(refine)
         frame = "object"
     else:
+        if refine is not None:
+            raise CordexError("--refine", "needs the object (--object, or an observation that names it): the Adapt energy needs its mesh")
         r = np.asarray(res["residual_mm"], np.float64) / 1000
         gs = pose_grasp_set(predictor.hand, res["root_pos"], res["root_quat"], res["q"], stage="predict", frame="camera",
                             terms=["recovery_residual"], intrinsics=np.asarray(obs["intrinsics"]).tolist())
@@ -229,5 +250,6 @@ def write_predicted_grasps(path: str, predictor: Predictor, res: dict, obs: dict
     return gs, frame
 
 
-__all__ = ["OBS_KEYS", "Predictor", "parse_pose", "read_observation", "render_observation", "to_object_frame", "write_observation",
+__all__ = ["OBS_KEYS", "Predictor", "parse_pose", "read_observation", "refined", "render_observation", "to_object_frame",
+           "write_observation",
            "write_predicted_grasps"]
