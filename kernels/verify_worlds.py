@@ -75,45 +75,6 @@ def world_region_proximity(geoms: dict, samples: dict, world_object, bodies_per_
 
 
 @wp.kernel
-def _world_hand_in_object_depth(
-    # Model:
-    mesh_ids: wp.array(dtype=wp.uint64),  # (objects,) each object's mesh (object frame, winding-number support)
-    world_object: wp.array(dtype=wp.int32),  # (world,) the object of each world
-    geom_body: wp.array(dtype=wp.int32),  # body index within a world
-    geom_kind: wp.array(dtype=wp.int32),
-    geom_pose: wp.array(dtype=wp.transform),  # in the body frame
-    geom_size: wp.array(dtype=wp.vec3),
-    bodies_per_world: int,
-    object_body: int,
-    # Data in:
-    body_q: wp.array(dtype=wp.transform),
-    # Data out:
-    depth: wp.array(dtype=float),  # (world,), initialised to 0
-):
-    w, g, k = wp.tid()
-    base = w * bodies_per_world
-    p, r = primitive_core_point(geom_kind[g], geom_size[g], k)
-    x = wp.transform_point(wp.transform_multiply(body_q[base + geom_body[g]], geom_pose[g]), p)
-    xo = wp.transform_point(wp.transform_inverse(body_q[base + object_body]), x)
-    d = signed_distance(mesh_ids[world_object[w]], xo)  # negative inside
-    wp.atomic_max(depth, w, r - d)
-
-
-def world_hand_in_object_depth(mesh_ids, world_object, geoms: dict, bodies_per_world: int, object_body: int, body_q):
-    """(world,) deepest point of the hand's primitives inside each world's object (0 if none):
-    over each primitive's core points (:func:`.proximity.primitive_core_point`), its radius minus the
-    winding-number signed distance of the core point to the world's object mesh."""
-    dev = body_q.device
-    num_worlds = world_object.shape[0]
-    depth = wp.zeros(num_worlds, dtype=float, device=dev)
-    wp.launch(_world_hand_in_object_depth, dim=(num_worlds, geoms["body"].shape[0], CORE_POINTS),
-              inputs=[mesh_ids, world_object, geoms["body"], geoms["kind"], geoms["pose"], geoms["size"], bodies_per_world,
-                      object_body, body_q], outputs=[depth], device=dev)
-    return depth
-
-
-
-@wp.kernel
 def _world_group_hand_in_object_depth(
     # Model:
     mesh_ids: wp.array(dtype=wp.uint64),  # (objects,) each object's mesh (object frame, winding-number support)
@@ -139,6 +100,21 @@ def _world_group_hand_in_object_depth(
     x = wp.transform_point(wp.transform_multiply(body_q[base + geom_body[g]], geom_pose[g]), p)
     xo = wp.transform_point(wp.transform_inverse(body_q[base + object_body]), x)
     wp.atomic_max(depth, w, grp, r - signed_distance(mesh_ids[world_object[w]], xo))
+
+
+def world_hand_in_object_depth(mesh_ids, world_object, geoms: dict, bodies_per_world: int, object_body: int, body_q):
+    """(world,) deepest point of the hand's primitives inside each world's object (0 if none):
+    over each primitive's core points (:func:`.proximity.primitive_core_point`), its radius minus the
+    winding-number signed distance of the core point to the world's object mesh (every primitive in
+    one group of :func:`world_group_depth`'s kernel)."""
+    dev = body_q.device
+    num_worlds = world_object.shape[0]
+    n = geoms["body"].shape[0]
+    depth = wp.zeros((num_worlds, 1), dtype=float, device=dev)
+    wp.launch(_world_group_hand_in_object_depth, dim=(num_worlds, n, CORE_POINTS),
+              inputs=[mesh_ids, world_object, geoms["body"], geoms["kind"], geoms["pose"], geoms["size"],
+                      wp.zeros(n, dtype=wp.int32, device=dev), bodies_per_world, object_body, body_q], outputs=[depth], device=dev)
+    return depth.flatten()
 
 
 def world_group_depth(mesh_ids, geoms: dict, samples: dict, world_object, bodies_per_world: int, object_body: int, body_q,
