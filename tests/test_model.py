@@ -259,7 +259,9 @@ def test_tiny_model_overfits_four_samples(hands, clouds, spray, rng):
     """250 Adam steps on four fixed samples (a generated spray bottle seen from four sides, a real
     Inspire pose each), all loss terms on: the mean D error falls below 30 % of its initial value, and
     over the near pairs (true distance < 10 cm, the ones multilateration weighs most) below 80 % of
-    the error of the best constant (their median); measured 21 % and 64 %. (The initial error of the
+    the error of the best constant (their median); measured 21 % and 64 %. The grasps recovered from
+the fitted D put the hand cloud within half the untrained model's distance of the targets
+(measured 136 -> 32 mm). (The initial error of the
     near pairs depends on where the untrained softplus happens to start: no bound relative to it.)"""
     from cordex_warp.training.losses import LossWeights, grasp_losses
     from cordex_warp.training.model import GraspPredictor, PredictorConfig
@@ -278,7 +280,16 @@ def test_tiny_model_overfits_four_samples(hands, clouds, spray, rng):
             return (float((out.D - true).abs().mean()), float((out.D - true).abs()[true < 0.1].mean()),
                     float((near - near.median()).abs().mean()))
 
-    first = errors()
+    def recovered_error():  # mean distance of the recovered grasps' hand cloud to the target cloud (metres)
+        from cordex_warp.training.recovery import GraspRecovery
+
+        with torch.no_grad():
+            out = model(pts, nrm, rgb, K, hand_target=target, sample=False)
+        res = GraspRecovery(hands["inspire"], cloud=cloud)(out.anchors.double(), out.D.double())
+        x = cloud.world(hands["inspire"], res["root_pos"], res["root_quat"], res["q"])
+        return float(np.linalg.norm(x - target.double().numpy(), axis=-1).mean())
+
+    first, first_rec = errors(), recovered_error()
     for _ in range(250):
         out = model(pts, nrm, rgb, K, hand_target=target, sample=False)
         loss = grasp_losses(out, target, cloud, LossWeights())["total"]
@@ -286,8 +297,10 @@ def test_tiny_model_overfits_four_samples(hands, clouds, spray, rng):
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
-    last = errors()
+    last, last_rec = errors(), recovered_error()
     assert last[0] < 0.3 * first[0] and last[1] < 0.8 * last[2], (first, last)
+    # and the grasps recovered from the fitted D (multilateration, Kabsch, IK) come close to the targets
+    assert last_rec < 0.5 * first_rec, (first_rec, last_rec)
 
 
 # ---------------------------------------------------------------------------------------------- backbones
