@@ -116,6 +116,19 @@ def _config(cls, kwargs: dict, sets, rename=None):
     return build(cls, values, parsed.get(section), labels)
 
 
+def _settings_options(module: str, name: str):
+    """A decorator adding the click options of the settings class ``cordex_warp.<module>.<name>``."""
+
+    def deco(fn):
+        import importlib
+
+        from .config import click_options
+
+        return click_options(getattr(importlib.import_module(f".{module}", __package__), name))(fn)
+
+    return deco
+
+
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="cordex")
 def main():
@@ -340,12 +353,6 @@ def hands_export(name, fmt, out, annotations, as_json):
 
 
 # ----------------------------------------------------------------------------------- objects
-def _objects_options(fn):
-    from .config import click_options
-    from .objects import ObjectsConfig
-
-    return click_options(ObjectsConfig)(fn)
-
 
 @main.group("objects")
 def objects_grp():
@@ -372,7 +379,7 @@ def objects_categories(as_json):
 
 @objects_grp.command("generate")
 @click.option("--category", required=True, help="One of the nine categories (see `cordex objects categories`).")
-@_objects_options
+@_settings_options("objects", "ObjectsConfig")
 @click.option("--out", required=True, help="Output folder (one .usda per object; job.json records them).")
 @restart_option
 @executor_options
@@ -470,17 +477,11 @@ def contacts_grp():
     """Contact sets: K candidate contacts per fingertip, in the object frame."""
 
 
-def _contacts_options(fn):
-    from .config import click_options
-    from .contacts import ContactsConfig
-
-    return click_options(ContactsConfig)(fn)
-
 
 @contacts_grp.command("from-regions")
 @click.argument("object_usd")
 @click.option("--out", required=True, help="Output contacts .json file.")
-@_contacts_options
+@_settings_options("contacts", "ContactsConfig")
 @set_option
 @json_option
 def contacts_from_regions(object_usd, out, sets, as_json, **opts):
@@ -554,18 +555,12 @@ def demo_ingest(demo, as_json, **opts):
     _emit(as_json, s, "\n".join(lines))
 
 
-def _transfer_options(fn):
-    from .config import click_options
-    from .transfer import TransferConfig
-
-    return click_options(TransferConfig)(fn)
-
 
 @main.command("transfer")
 @click.option("--demo", "demo", required=True, help="Demo folder (ingested first if needed).")
 @click.option("--object", "objects", multiple=True, required=True, help="Object USD file or a folder of them (repeatable).")
 @click.option("--out", required=True, help="Folder of contacts files (<object id>.json), resumable.")
-@_transfer_options
+@_settings_options("transfer", "TransferConfig")
 @set_option
 @device_option
 @restart_option
@@ -607,18 +602,12 @@ def _usd_files(objects) -> list[str]:
 
 
 # ----------------------------------------------------------------------------------- adapt
-def _adapt_options(fn):
-    from .adapt import AdaptConfig
-    from .config import click_options
-
-    return click_options(AdaptConfig)(fn)
-
 
 @main.command("adapt")
 @click.option("--hand", required=True, help="Built-in hand name or hand file.")
 @click.option("--object", "objects", multiple=True, required=True, help="Object USD (repeatable; batched in one launch).")
 @click.option("--contacts", "contacts", multiple=True, required=True, help="Contacts file per object, same order.")
-@_adapt_options
+@_settings_options("adapt", "AdaptConfig")
 @set_option
 @device_option
 @click.option("--annotations", default=None, help="Annotation file for an MJCF/URDF hand.")
@@ -648,17 +637,11 @@ def adapt_cmd(hand, objects, contacts, sets, device, annotations, out, restart, 
 
 
 # ----------------------------------------------------------------------------------- verify
-def _verify_options(fn):
-    from .config import click_options
-    from .verify import VerifyConfig
-
-    return click_options(VerifyConfig)(fn)
-
 
 @main.command("verify")
 @click.argument("grasps")
 @click.option("--out", required=True, help="Results file (.npz); finished batches wait in <out>.parts/ until the end.")
-@_verify_options
+@_settings_options("verify", "VerifyConfig")
 @set_option
 @device_option
 @click.option("--hand", default=None, help="Hand (built-in name or file); must be the grasp set's hand.")
@@ -692,16 +675,10 @@ def verify_cmd(grasps, out, sets, device, hand, record, clamp, restart, executor
 
 
 # ----------------------------------------------------------------------------------- render
-def _render_options(fn):
-    from .config import click_options
-    from .render import RenderConfig
-
-    return click_options(RenderConfig)(fn)
-
 
 @main.command("render")
 @click.option("--object", "objects", multiple=True, required=True, help="Object USD file or a folder of them (repeatable).")
-@_render_options
+@_settings_options("render", "RenderConfig")
 @set_option
 @device_option
 @click.option("--out", required=True, help="Dataset folder (manifest.json + <object id>/views_*.npz).")
@@ -833,17 +810,11 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
 
 
 # ----------------------------------------------------------------------------------- crosscheck
-def _crosscheck_options(fn):
-    from .config import click_options
-    from .crosscheck import CrosscheckConfig
-
-    return click_options(CrosscheckConfig)(fn)
-
 
 @main.command("crosscheck")
 @click.argument("results")
 @click.option("--grasps", default=None, help="The results' grasp set (default: the one the results file records).")
-@_crosscheck_options
+@_settings_options("crosscheck", "CrosscheckConfig")
 @set_option
 @device_option
 @click.option("--hand", default=None, help="Hand (built-in name or file), where the grasp set's is not built in.")
@@ -860,12 +831,6 @@ def crosscheck_cmd(results, grasps, sets, device, hand, as_json, **opts):
 
 
 # ----------------------------------------------------------------------------------- snapshot
-def _snapshot_options(fn):
-    from .config import click_options
-    from .snapshot import SnapshotConfig
-
-    return click_options(SnapshotConfig)(fn)
-
 
 @main.command("snapshot")
 @click.argument("grasps", nargs=-1, required=True)
@@ -873,7 +838,7 @@ def _snapshot_options(fn):
 @click.option("--index", "indices", multiple=True, type=int, help="Grasp indices across the sets in order (repeatable; default: "
               "the first or best --max-grasps).")
 @click.option("--out", required=True, help="Contact sheet (.png).")
-@_snapshot_options
+@_settings_options("snapshot", "SnapshotConfig")
 @set_option
 @device_option
 @json_option
@@ -904,12 +869,6 @@ def _learner_sections() -> dict:
     return {"train": TrainConfig, "samples": SampleConfig, "model": PredictorConfig, "loss": LossWeights}
 
 
-def _train_options(fn):
-    from .config import click_options
-    from .training.settings import TrainConfig
-
-    return click_options(TrainConfig)(fn)
-
 
 @main.command("train")
 @click.option("--run", "--run-dir", "run_dir", required=True,
@@ -918,7 +877,7 @@ def _train_options(fn):
 @click.option("--hand", required=True, help="Hand whose grasps to predict (a built-in name).")
 @click.option("--category", "categories", multiple=True, help="Train on these categories only (repeatable; default: all).")
 @click.option("--out", required=True, help="Training folder: last.pt (resume), best.pt, log.csv, loss.png, train.json.")
-@_train_options
+@_settings_options("training.settings", "TrainConfig")
 @click.option("--set", "sets", multiple=True, metavar="SECTION.KEY=VALUE",
               help="Settings of train, samples, model and loss, e.g. --set model.dim=128 --set samples.source=render.")
 @device_option
@@ -1015,12 +974,6 @@ def predict_cmd(checkpoint, observation, object_path, pose, camera, width, heigh
                       f"{s['residual_mm']:.2f} mm")
 
 
-def _eval_options(fn):
-    from .config import click_options
-    from .training.evaluate import EvalConfig
-
-    return click_options(EvalConfig)(fn)
-
 
 @main.command("eval")
 @click.option("--run", "run_dir", required=True, help="Run directory whose held-out objects are evaluated.")
@@ -1028,7 +981,7 @@ def _eval_options(fn):
 @click.option("--checkpoint", "checkpoints", multiple=True, help="A trained predictor (repeatable: the full model, ablations, the D(R,O) baseline).")
 @click.option("--no-engine", is_flag=True, help="Leave out the data engine's row (the run's own adapted grasps).")
 @click.option("--out", required=True, help="Folder: table.md, table.csv, chart.png, eval.json, grasps_*.npz, verify_*.npz.")
-@_eval_options
+@_settings_options("training.evaluate", "EvalConfig")
 @click.option("--set", "sets", multiple=True, metavar="SECTION.KEY=VALUE", help="Settings of eval and verify.")
 @device_option
 @json_option

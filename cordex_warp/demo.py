@@ -379,7 +379,7 @@ def make_demo(category: str, out: str, frames: int = 12, width: int = 256, heigh
     """Write the built-in demo of ``category`` to the folder ``out`` (see the module docstring)."""
     from .geometry import surface_samples
     from .objects import generate_object, resolve_category
-    from .render import Renderer, ViewBatch, intrinsics_from_fov, look_at
+    from .render import Renderer, ViewBatch, intrinsics_from_fov, look_at, rgb_uint8
     from .transforms import mat_to_quat, quat_to_mat
     from .warp_setup import init_warp
 
@@ -422,7 +422,7 @@ def make_demo(category: str, out: str, frames: int = 12, width: int = 256, heigh
     tips_c = np.einsum("tji,tfj->tfi", Rc, noisy - cams[:, None, :3])
     os.makedirs(out, exist_ok=True)
     atomic_savez(os.path.join(out, "frames.npz"), compressed=True,
-                 rgb=np.clip(res["rgb"].numpy() * 255 + 0.5, 0, 255).astype(np.uint8), mask=(res["mask"].numpy() > 0).astype(np.uint8),
+                 rgb=rgb_uint8(res["rgb"]), mask=(res["mask"].numpy() > 0).astype(np.uint8),
                  intrinsics=K, cam_pose=cam_recon, depth=res["depth"].numpy().astype(np.float32))
     atomic_savez(os.path.join(out, "object.npz"), points=to_recon(pts).astype(np.float32), normals=(nrm @ R0.T).astype(np.float32))
     atomic_savez(os.path.join(out, "hand.npz"), keypoints=tips_c.astype(np.float32))

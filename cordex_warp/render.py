@@ -298,6 +298,12 @@ class Renderer:
         return res
 
 
+def rgb_uint8(rgb) -> np.ndarray:
+    """8-bit colours (..., 3) uint8 of the renderer's float RGB in [0, 1] (a Warp array or NumPy), rounded."""
+    rgb = rgb.numpy() if hasattr(rgb, "numpy") else np.asarray(rgb)
+    return np.clip(rgb * 255 + 0.5, 0, 255).astype(np.uint8)
+
+
 def project(points_cam: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
     """Pixel coordinates (..., 2) of camera-frame points (OpenCV convention, pixel centres at +0.5)."""
     fx, fy, cx, cy = (intrinsics[..., i, None] for i in range(4))
@@ -389,7 +395,7 @@ def render_shard(ctx, shard, settings) -> dict:
     n = a["views"]
     atomic_savez(ctx.path(a["output"]), compressed=True,
                  depth=res["depth"].numpy().astype(np.float32), depth_clean=res["depth_clean"].numpy().astype(np.float32),
-                 rgb=np.clip(res["rgb"].numpy() * 255 + 0.5, 0, 255).astype(np.uint8), mask=res["mask"].numpy().astype(np.uint8),
+                 rgb=rgb_uint8(res["rgb"]), mask=res["mask"].numpy().astype(np.uint8),
                  normal=res["normal"].numpy().astype(np.float16), intrinsics=views.intrinsics.astype(np.float64),
                  cam_pose=views.cam_pose.astype(np.float64), object_pose=np.array([i[0][1] for i in views.instances], np.float64),
                  points=pts.astype(np.float32), view_index=np.arange(a["first_view"], a["first_view"] + n, dtype=np.int32),
@@ -536,5 +542,5 @@ class RenderDataset:
 
 
 __all__ = ["DepthNoise", "Renderer", "RenderConfig", "RenderDataset", "ViewBatch", "ViewMode", "NoiseModel", "Sampling",
-           "cube_views", "fibonacci_sphere", "intrinsics_from_fov", "look_at", "project", "render_dataset", "render_job",
+           "cube_views", "fibonacci_sphere", "intrinsics_from_fov", "look_at", "project", "rgb_uint8", "render_dataset", "render_job",
            "sphere_views"]

@@ -29,6 +29,7 @@ import numpy as np
 
 from .config import Choice, setting, validate
 from .errors import CordexError, check_output
+from .npz_io import write_bytes_atomic
 from .transforms import mat_to_quat, quat_to_mat
 
 # verdict -> hand colour (RGB in [0, 1])
@@ -399,16 +400,8 @@ def write_png(path: str, image: np.ndarray):
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(np.asarray(image, np.uint8)[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 9])
     if not ok:
         raise CordexError(path, "PNG encoding failed")
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(buf.tobytes())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    write_bytes_atomic(path, buf.tobytes())
 
 
 def write_contact_sheet(grasps_path, out_png: str, results_path=None, indices=None, max_grasps: int | None = None,

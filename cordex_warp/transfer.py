@@ -428,6 +428,7 @@ def transfer_to_object(demo, ingested, asset, cfg: TransferConfig | None = None,
     import trimesh
 
     from .contacts import ContactSet
+    from .render import rgb_uint8
     from .warp_setup import init_warp
 
     cfg = cfg or TransferConfig()
@@ -437,7 +438,7 @@ def transfer_to_object(demo, ingested, asset, cfg: TransferConfig | None = None,
     vb, ren = _render_sphere(asset, cfg, device)
     t_render = time.perf_counter() - t0
     masks1 = ren["mask"] > 0
-    rgb1 = np.clip(ren["rgb"] * 255 + 0.5, 0, 255).astype(np.uint8)
+    rgb1 = rgb_uint8(ren["rgb"])
     frames = sorted({t for c in ingested.contacts.values() for t in c["frames"]})
     if cfg.max_frames:
         frames = frames[:: max(1, int(np.ceil(len(frames) / cfg.max_frames)))]

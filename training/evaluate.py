@@ -75,7 +75,7 @@ def predict_objects(predictor, objects: list[dict], cfg: EvalConfig, sample_cfg,
     object, ``cfg.grasps`` grasps each, in the object's frame; one grasp set of them all (joined by
     object id) and per grasp its observation index."""
     from cordex_warp.grasps import GraspSet
-    from cordex_warp.render import DepthNoise, Renderer, cube_views
+    from cordex_warp.render import DepthNoise, Renderer, cube_views, rgb_uint8
     from cordex_warp.scenes.object_usd import read_object_usd
 
     from .predict import refined, to_object_frame
@@ -93,7 +93,7 @@ def predict_objects(predictor, objects: list[dict], cfg: EvalConfig, sample_cfg,
         out = renderer.render(views, DepthNoise.preset(sample_cfg.noise.value), seed=int(rng.integers(2 ** 31)), require_visible=False)
         depth, rgb, mask = out["depth"].numpy(), out["rgb"].numpy(), out["mask"].numpy()
         for v in range(cfg.poses):
-            obs = {"depth": depth[v], "rgb": np.clip(rgb[v] * 255 + 0.5, 0, 255).astype(np.uint8), "mask": mask[v],
+            obs = {"depth": depth[v], "rgb": rgb_uint8(rgb[v]), "mask": mask[v],
                    "intrinsics": views.intrinsics[v]}
             if not (mask[v] > 0).any():
                 continue  # the object left the image (rare at these distances): no observation
@@ -128,7 +128,6 @@ def evaluate(run: str, hand: str, checkpoints: list[str], out: str, cfg: EvalCon
     ``cfg.split`` objects for ``hand``; writes the folder ``out`` (see the module) and returns its summary."""
     from cordex_warp.config import from_dict
     from cordex_warp.errors import check_output
-    from cordex_warp.grasps import GraspSet
     from cordex_warp.verify import VerifyResults, verify_grasp_set
     from cordex_warp.warp_setup import init_warp
 
@@ -175,7 +174,7 @@ def evaluate(run: str, hand: str, checkpoints: list[str], out: str, cfg: EvalCon
             res = VerifyResults.load(vp).check_for(gp, vp)
             for k in ok:
                 ok[k].append(np.asarray(res.arrays[k], bool))
-            cat_of += [o["category"]] * len(GraspSet.load(gp))
+            cat_of += [o["category"]] * len(res)  # one verdict per grasp of the set (check_for: its SHA-256)
         if cat_of:
             rows["data engine"] = _rates(categories, {k: np.concatenate(v) for k, v in ok.items()}, np.array(cat_of))
     summary = {"run": os.path.abspath(run), "hand": hand, "split": cfg.split, "protocol": to_dict(cfg),
@@ -226,7 +225,9 @@ def _write_tables(out: str, s: dict):
     import csv
     import io
 
-    from .train import _atomic, _atomic_text
+    from cordex_warp.npz_io import write_bytes_atomic, write_text_atomic
+
+    from .train import _serialised
 
     cats = s["categories"] + ["all"]
     md = [f"# {s['hand']} on the {s['split']} split of {os.path.basename(s['run'])} ({len(s['objects'])} objects)", "",
@@ -249,9 +250,9 @@ def _write_tables(out: str, s: dict):
                         f"{rate('functional'):.4f}"])
         md.append(f"| {label} | " + " | ".join(cells) + " |")
     md += ["", f"Protocol: {json.dumps(s['protocol'])}; commit {s['commit'] or 'unknown'}."]
-    _atomic_text(os.path.join(out, "table.md"), "\n".join(md) + "\n")
-    _atomic_text(os.path.join(out, "table.csv"), buf.getvalue())
-    _atomic_text(os.path.join(out, "eval.json"), json.dumps(s, indent=1))
+    write_text_atomic(os.path.join(out, "table.md"), "\n".join(md) + "\n")
+    write_text_atomic(os.path.join(out, "table.csv"), buf.getvalue())
+    write_text_atomic(os.path.join(out, "eval.json"), json.dumps(s, indent=1))
     import matplotlib
 
     matplotlib.use("Agg")
@@ -273,7 +274,7 @@ def _write_tables(out: str, s: dict):
     ax.set_title(f"{s['hand']}: {s['split']} split", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    _atomic(os.path.join(out, "chart.png"), lambda tmp: fig.savefig(tmp, format="png"))
+    write_bytes_atomic(os.path.join(out, "chart.png"), _serialised(lambda f: fig.savefig(f, format="png")))
     plt.close(fig)
 
 

@@ -112,7 +112,7 @@ def render_observation(object_path: str, pose: np.ndarray, camera: np.ndarray | 
     """An observation of the object file ``object_path`` at world ``pose`` (7,), rendered with the
     Warp renderer from camera position ``camera`` (3,) looking at the object (default: 0.5 m away
     along (1, -1, 1))."""
-    from cordex_warp.render import DepthNoise, Renderer, ViewBatch, intrinsics_from_fov, look_at
+    from cordex_warp.render import DepthNoise, Renderer, ViewBatch, intrinsics_from_fov, look_at, rgb_uint8
     from cordex_warp.scenes.object_usd import read_object_usd
     from cordex_warp.warp_setup import init_warp
 
@@ -129,7 +129,7 @@ def render_observation(object_path: str, pose: np.ndarray, camera: np.ndarray | 
     mask = out["mask"].numpy()[0]
     if not (mask > 0).any():
         raise CordexError(f"--camera {eye.tolist()}", "the object is not in view")
-    return {"depth": out["depth"].numpy()[0].astype(np.float32), "rgb": np.clip(out["rgb"].numpy()[0] * 255 + 0.5, 0, 255).astype(np.uint8),
+    return {"depth": out["depth"].numpy()[0].astype(np.float32), "rgb": rgb_uint8(out["rgb"].numpy()[0]),
             "mask": mask.astype(np.int32), "intrinsics": k, "cam_pose": vb.cam_pose[0], "object_pose": np.asarray(pose, np.float64),
             "object": os.path.abspath(object_path)}
 

@@ -36,6 +36,7 @@ import torch
 
 from cordex_warp.config import build, from_dict, to_dict
 from cordex_warp.errors import CordexError
+from cordex_warp.npz_io import write_bytes_atomic, write_text_atomic
 
 from .settings import Preset, TrainConfig
 
@@ -44,21 +45,11 @@ LOG_FIELDS = ("step", "split", "total", "distance", "kl", "pose", "penetration",
 
 
 # ---------------------------------------------------------------------------------------------- checkpoints
-def _atomic(path: str, write):
-    tmp = f"{path}.tmp{os.getpid()}"
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-def _atomic_text(path: str, text: str):
-    def w(tmp):
-        with open(tmp, "w") as f:
-            f.write(text)
-    _atomic(path, w)
+def _serialised(write) -> bytes:
+    """The bytes ``write(file)`` writes (a torch checkpoint, a figure), for an atomic write of them."""
+    buf = io.BytesIO()
+    write(buf)
+    return buf.getvalue()
 
 
 def cloud_to_dict(cloud) -> dict:
@@ -123,7 +114,7 @@ def _write_log(path: str, rows: list[dict]):
     w = csv.DictWriter(buf, LOG_FIELDS, lineterminator="\n")
     w.writeheader()
     w.writerows(rows)
-    _atomic_text(path, buf.getvalue())
+    write_text_atomic(path, buf.getvalue())
 
 
 def plot_losses(rows: list[dict], path: str, title: str = ""):
@@ -155,10 +146,7 @@ def plot_losses(rows: list[dict], path: str, title: str = ""):
             ax.legend()
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-
-    def w(tmp):
-        fig.savefig(tmp, format="png")
-    _atomic(path, w)
+    write_bytes_atomic(path, _serialised(lambda f: fig.savefig(f, format="png")))
     plt.close(fig)
 
 
@@ -273,7 +261,7 @@ def train(run: str, hand_name: str, out: str, cfg: TrainConfig | None = None, sa
         if full:
             d["optimizer"] = opt.state_dict()
             d["rng"] = {"torch": torch.get_rng_state(), "cuda": torch.cuda.get_rng_state(tdev) if tdev.type == "cuda" else None}
-        _atomic(path, lambda tmp: torch.save(d, tmp))
+        write_bytes_atomic(path, _serialised(lambda f: torch.save(d, f)))
 
     def validate_now() -> dict:
         if val_src is None:
@@ -341,7 +329,7 @@ def train(run: str, hand_name: str, out: str, cfg: TrainConfig | None = None, sa
                     save(best, full=False)  # without validation the latest weights are the best known
                 save(last, full=True)
                 _write_log(log_path, rows)
-                _atomic_text(os.path.join(out, "train.json"), json.dumps({**meta, "step": step, "best_val": best_val}, indent=1))
+                write_text_atomic(os.path.join(out, "train.json"), json.dumps({**meta, "step": step, "best_val": best_val}, indent=1))
             if world > 1:
                 torch.distributed.barrier()
     if bar is not None:
