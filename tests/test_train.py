@@ -274,6 +274,12 @@ def test_bad_checkpoints_and_observations_exit_2(run, trained, tmp_path, device)
     refused(cordex("predict", "--checkpoint", ck, "--out", out, check=False), "--observation")
     refused(cordex("predict", "--checkpoint", ck, "--object", obj, "--pose", "1,2", "--out", out, check=False), "--pose")
     assert not os.path.exists(out)
+    # a training or an evaluation refused for its run leaves no folder behind
+    for cmd in (["train", "--run", str(tmp_path), "--hand", "inspire", *TINY], ["eval", "--run", str(tmp_path), "--hand", "inspire"],
+                ["train", "--run", run, "--hand", "shadow", *TINY]):
+        folder = str(tmp_path / "refused")
+        refused(cordex(*cmd, "--out", folder, check=False), "run" if cmd[2] == str(tmp_path) else "shadow")
+        assert not os.path.exists(folder)
 
 
 # ------------------------------------------------------------------------------------------------ eval

@@ -139,7 +139,6 @@ def evaluate(run: str, hand: str, checkpoints: list[str], out: str, cfg: EvalCon
     if not checkpoints and not engine:
         raise CordexError("eval", "nothing to evaluate: give --checkpoint, or keep the data engine's row")
     check_output(out, "folder", inputs=(run, *checkpoints))
-    os.makedirs(out, exist_ok=True)
     predictors, labels = [], []
     cats = None
     for ck in checkpoints:
@@ -153,6 +152,7 @@ def evaluate(run: str, hand: str, checkpoints: list[str], out: str, cfg: EvalCon
         p.sample_cfg = from_dict(SampleConfig, p.settings.get("samples", {}), f"{ck} sample settings")
     objects = _objects(run, cfg.split, cats)
     categories = sorted({o["category"] for o in objects})
+    os.makedirs(out, exist_ok=True)  # the inputs checked: nothing is left behind when they are refused
     rows, sheets, t0 = {}, {}, time.perf_counter()
     for p, label in zip(predictors, labels):
         gs, _ = predict_objects(p, objects, cfg, p.sample_cfg, device, progress)

@@ -207,12 +207,10 @@ def train(run: str, hand_name: str, out: str, cfg: TrainConfig | None = None, sa
     cats = sorted(set(categories or ()))
     settings = {"train": to_dict(cfg), "samples": to_dict(sample_cfg), "model": to_dict(mcfg), "loss": to_dict(loss_cfg)}
     last, best = os.path.join(out, "last.pt"), os.path.join(out, "best.pt")
-    if rank == 0:
-        if restart and os.path.isdir(out):
-            for name in ("last.pt", "best.pt", "log.csv", "loss.png", "train.json"):
-                if os.path.exists(os.path.join(out, name)):
-                    os.remove(os.path.join(out, name))
-        os.makedirs(out, exist_ok=True)
+    if rank == 0 and restart and os.path.isdir(out):
+        for name in ("last.pt", "best.pt", "log.csv", "loss.png", "train.json"):
+            if os.path.exists(os.path.join(out, name)):
+                os.remove(os.path.join(out, name))
     ck = load_checkpoint(last) if os.path.isfile(last) else None
     if ck is not None:
         old = {k: dict(ck.get("settings", {}).get(k, {})) for k in settings}
@@ -246,6 +244,8 @@ def train(run: str, hand_name: str, out: str, cfg: TrainConfig | None = None, sa
         val_src = make_source(run, hand, cloud, sample_cfg, mcfg.num_points, tdev, "val", cats, stream=1)
     except CordexError:
         val_src = None  # no val object with a verified grasp: validation is skipped (said in train.json)
+    if rank == 0:
+        os.makedirs(out, exist_ok=True)  # the run and its grasps checked: nothing is left behind when they are refused
     log_path = os.path.join(out, "log.csv")
     rows = _read_log(log_path, step) if rank == 0 else []
     meta = {"format": FORMAT, "version": VERSION, "run": os.path.abspath(run), "hand": hand.name, "categories": cats,
