@@ -10,7 +10,8 @@ A real scan, as a user brings it (the YCB power drill, regions from its README):
         --functional trigger=box:0.000,0.008,0.092,0.026,0.036,0.118 \
         --avoid chuck=sphere:0.085,0.068,0.158,0.035 --out ycb_drill.usda
 
-Per hand and category: contacts from the labelled regions, ``--grasps`` adapted grasps (the
+Per hand and category: contacts transferred from the category's built-in demonstration (what
+``cordex run`` does; ``--contacts regions`` for the labelled-region oracle), ``--grasps`` adapted grasps (the
 default AdaptConfig, ``--iterations``, ``--oversample``); "ok" = every designated finger within
 2 mm of the surface with < 1 mm interpenetration; the batched Newton verification (default D(R,O)
 protocol) of the grasps and of two bad controls of each (the hand fully opened at the same root
@@ -46,7 +47,7 @@ def contacts_for(a, args, folder: str):
     if args.contacts == "regions":
         return from_regions(a)
     from cordex_warp.demo import Demo, ingest, make_demo
-    from cordex_warp.transfer import TransferConfig, transfer_to_object
+    from cordex_warp.transfer import TransferConfig, TransferMethod, transfer_to_object
 
     demo = os.path.join(folder, f"demo_{a.category}")
     if not os.path.exists(os.path.join(demo, "ingested.json")):
@@ -54,7 +55,7 @@ def contacts_for(a, args, folder: str):
         ingest(demo)
     from cordex_warp.demo import IngestedDemo
 
-    cfg = TransferConfig(clusters=1) if args.contacts == "transfer1" else TransferConfig()
+    cfg = {"transfer1": TransferConfig(clusters=1), "3d": TransferConfig(method=TransferMethod.ALIGN_3D)}.get(args.contacts, TransferConfig())
     return transfer_to_object(Demo.load(demo), IngestedDemo.load(demo), a, cfg, args.device).contacts
 
 
@@ -159,8 +160,9 @@ def main():
                     "seed and index): held-out objects in random orientations")
     ap.add_argument("--substeps", type=int, default=0, help="substeps of the batched verification (0: the protocol's 2)")
     ap.add_argument("--reference-substeps", type=int, default=0, help="also run MuJoCo C with this many substeps (0: off)")
-    ap.add_argument("--contacts", choices=["regions", "transfer", "transfer1"], default="regions",
-                    help="contacts from the labelled regions, or transferred from the built-in demo (K=3, or K=1)")
+    ap.add_argument("--contacts", choices=["regions", "transfer", "transfer1", "3d"], default="transfer",
+                    help="contacts transferred from the category's built-in demo (the data engine's default, K=3; transfer1: "
+                         "K=1; 3d: the 3D-matching ablation), or from the labelled regions (an oracle)")
     ap.add_argument("--objects", default=None, help="comma-separated object files (imports, e.g. a real scan) instead of the "
                     "categories' default objects")
     ap.add_argument("--compare-default", action="store_true", help="with --objects: also each object's category's default object")

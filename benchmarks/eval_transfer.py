@@ -7,8 +7,9 @@ object (:func:`cordex_warp.demo.authored_contacts`), which transfer never reads.
 the same objects:
 
 - ``2d``: the transfer (2D matching, back-projection, 3D clustering), K candidates per finger;
-- ``3d``: what one-shot 3D matching amounts to: the demo's point cloud aligned to the object by
-  PCA (axes signed by third moments, scaled by the RMS radius), each contact's nearest point;
+- ``3d``: what one-shot 3D matching amounts to (``transfer.method=3d``, :func:`cordex_warp.transfer.align_3d`):
+  the demo's point cloud aligned to the object by PCA (axes signed by third moments, scaled by the
+  RMS radius), each contact's nearest point;
 - ``identity``: the transfer to the demo's own object (at a random pose);
 - ``chance``: K random surface points per finger.
 
@@ -56,36 +57,6 @@ def moved(asset, rng):
     return out, R, t
 
 
-def pca_frame(points):
-    c = points.mean(0)
-    X = points - c
-    _, _, Vt = np.linalg.svd(X, full_matrices=False)
-    B = Vt.T
-    skew = ((X @ B) ** 3).mean(0)
-    B = B * np.where(skew < 0, -1.0, 1.0)
-    if np.linalg.det(B) < 0:
-        B[:, 2] *= -1
-    return c, B, float(np.sqrt((X ** 2).sum(1).mean()))
-
-
-def baseline_3d(demo_points, demo_contacts, target, k_samples=4000):
-    """{finger: (1, 3)} nearest target points to the demo contacts after a PCA alignment."""
-    import trimesh
-
-    from cordex_warp.geometry import surface_samples
-
-    tp, _, _ = surface_samples(target.vertices, target.faces, k_samples, seed=3)
-    cs, Bs, rs = pca_frame(demo_points)
-    ct, Bt, rt = pca_frame(tp)
-    mesh = trimesh.Trimesh(target.vertices, target.faces, process=False)
-    out = {}
-    for f, c in demo_contacts.items():
-        p = ct + Bt @ (Bs.T @ (c["position"] - cs)) * (rt / rs)
-        on, _, _ = trimesh.proximity.closest_point(mesh, p[None])
-        out[f] = on
-    return out
-
-
 def score(cands: dict, confs: dict | None, gt: dict, target, designated, diag) -> dict:
     """Per finger: top-1 / any hit (designated), top-1 error mm, PCK, confident-is-closest."""
     import trimesh
@@ -115,7 +86,7 @@ def score(cands: dict, confs: dict | None, gt: dict, target, designated, diag) -
 def run(args):
     from cordex_warp.demo import DEMO_SEED, Demo, authored_contacts, ingest, make_demo
     from cordex_warp.objects import CATEGORIES, generate_object
-    from cordex_warp.transfer import TransferConfig, load_matcher, transfer_to_object
+    from cordex_warp.transfer import TransferConfig, align_3d, load_matcher, transfer_to_object
     from cordex_warp.warp_setup import init_warp
 
     device = init_warp(args.device)
@@ -131,7 +102,6 @@ def run(args):
         ing = ingest(folder)
         demo = Demo.load(folder)
         designated = CATEGORIES[cat].designated_fingers
-        demo_pts = demo.points * ing.scale
         targets = [("2d", generate_object(cat, HELD_OUT_SEED + i, 0)) for i in range(args.objects)]
         targets.append(("identity", generate_object(cat, DEMO_SEED, 0)))
         rows = {"2d": [], "3d": [], "identity": [], "chance": []}
@@ -146,7 +116,7 @@ def run(args):
             rows[kind].append(score({f: c["position"] for f, c in fingers.items()}, {f: c["confidence"] for f, c in fingers.items()},
                                     gt, target, designated, diag))
             if kind == "2d":
-                b = baseline_3d(demo_pts, ing.contacts, target)
+                b = {f: c["position"] for f, c in align_3d(demo, ing, target).contacts.fingers.items()}
                 rows["3d"].append(score(b, None, gt, target, designated, diag))
                 from cordex_warp.geometry import surface_samples
 

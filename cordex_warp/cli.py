@@ -982,7 +982,9 @@ def predict_cmd(checkpoint, observation, object_path, pose, camera, width, heigh
 @click.option("--no-engine", is_flag=True, help="Leave out the data engine's row (the run's own adapted grasps).")
 @click.option("--out", required=True, help="Folder: table.md, table.csv, chart.png, eval.json, grasps_*.npz, verify_*.npz.")
 @_settings_options("training.evaluate", "EvalConfig")
-@click.option("--set", "sets", multiple=True, metavar="SECTION.KEY=VALUE", help="Settings of eval and verify.")
+@click.option("--set", "sets", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Settings of eval and verify (verify: of the predicted grasps and of --engine-ablations; without it, the "
+                   "defaults and the run's own verify settings).")
 @device_option
 @json_option
 def eval_cmd(run_dir, hand, checkpoints, no_engine, out, sets, device, as_json, **opts):
@@ -997,14 +999,15 @@ def eval_cmd(run_dir, hand, checkpoints, no_engine, out, sets, device, as_json, 
         raise CordexError(f"--set {other[0]}.…", "this command takes settings of eval and verify")
     values, labels = values_of(opts, EvalConfig)
     cfg = build(EvalConfig, values, parsed.get("eval"), labels)
-    vcfg = build(VerifyConfig, None, parsed.get("verify"))
+    # no verify settings given: the defaults for the predicted grasps, the run's own for the engine's ablation rows
+    vcfg = build(VerifyConfig, None, parsed.get("verify")) if parsed.get("verify") else None
     with _quiet_stdout():
         s = evaluate(run_dir, hand, list(checkpoints), out, cfg, device=device, progress=_progress(as_json), verify_cfg=vcfg,
                      engine=not no_engine)
     lines = [f"{hand} on the {s['split']} split of {run_dir} ({len(s['objects'])} objects): success (all categories)"]
     for label, per in s["rows"].items():
         a = per["all"]
-        lines.append(f"  {label:16s} {a['success']}/{a['n']} ({100 * a['success'] / max(a['n'], 1):.1f} %)")
+        lines.append(f"  {label:22s} {a['success']}/{a['n']} ({100 * a['success'] / max(a['n'], 1):.1f} %)")
     lines.append(f"  tables in {out}/table.md, table.csv, chart.png")
     _emit(as_json, s, "\n".join(lines))
 

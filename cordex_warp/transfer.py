@@ -52,6 +52,11 @@ class MatcherKind(Choice):
     LOFTR = "loftr"
 
 
+class TransferMethod(Choice):
+    MATCH_2D = "2d"
+    ALIGN_3D = "3d"
+
+
 @dataclass(kw_only=True)
 class TransferConfig:
     """Settings of the transfer (``--set transfer.KEY=VALUE``)."""
@@ -60,6 +65,11 @@ class TransferConfig:
     matcher: MatcherKind = setting(MatcherKind.FLOW, choices=MatcherKind,
                                    help="2D matcher: flow (OpenCV, silhouette-aligned dense flow), sift, loftr (needs --weights)")
     weights: str | None = setting(None, cli=False, help="local weights file of a learned matcher (never downloaded)")
+    method: TransferMethod = setting(TransferMethod.MATCH_2D, choices=TransferMethod, cli=False,
+                                     help="2d: renders matched to the demo frames, back-projected and clustered (CorDex); "
+                                          "3d: the paper's 3D-matching ablation, the demo object's points aligned to the new "
+                                          "object's surface by their principal axes, each contact's nearest surface point "
+                                          "(one candidate per fingertip)")
     views: int = setting(64, min=4, max=1024, help="viewpoints on a sphere the new object is rendered from")
     size: int = setting(192, min=32, max=1024, help="render width and height, pixels")
     pool_views: int = setting(12, min=1, max=256, cli=False, help="renders per demo frame whose silhouettes agree best with "
@@ -432,6 +442,8 @@ def transfer_to_object(demo, ingested, asset, cfg: TransferConfig | None = None,
     from .warp_setup import init_warp
 
     cfg = cfg or TransferConfig()
+    if cfg.method == TransferMethod.ALIGN_3D:
+        return align_3d(demo, ingested, asset, cfg, object_path)
     device = init_warp(device)
     matcher = matcher or load_matcher(cfg, "cpu")
     t0 = time.perf_counter()
@@ -490,7 +502,52 @@ def transfer_to_object(demo, ingested, asset, cfg: TransferConfig | None = None,
                            "total_s": round(time.perf_counter() - t0, 3)}, unclustered)
 
 
-__all__ = ["TransferConfig", "MatcherKind", "Matcher", "Matches", "FlowMatcher", "SiftMatcher", "LoftrMatcher", "load_matcher",
+def principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(centroid, axes (3, 3) as columns, RMS radius) of a point cloud: principal axes, each signed so
+    that the third moment along it is positive (a right-handed frame), for aligning two clouds."""
+    c = points.mean(0)
+    X = points - c
+    _, _, vt = np.linalg.svd(X, full_matrices=False)
+    axes = vt.T * np.where(((X @ vt.T) ** 3).mean(0) < 0, -1.0, 1.0)
+    if np.linalg.det(axes) < 0:
+        axes[:, 2] *= -1
+    return c, axes, float(np.sqrt((X ** 2).sum(1).mean()))
+
+
+def align_3d(demo, ingested, asset, cfg: TransferConfig | None = None, object_path: str | None = None,
+             samples: int = 4000) -> TransferResult:
+    """The 3D-matching ablation (``transfer.method=3d``): the demo object's reconstructed points
+    (metres, the ingested scale) and the new object's surface samples are each put in their
+    principal frame (:func:`principal_frame`, scaled by the RMS radius); every demo contact is
+    carried through that alignment and snapped to the nearest surface point: one candidate per
+    fingertip, confidence 1. No rendering and no images: what matching the two shapes in 3D gives."""
+    import trimesh
+
+    from .contacts import ContactSet
+    from .geometry import surface_samples
+
+    cfg = cfg or TransferConfig()
+    t0 = time.perf_counter()
+    tp, _ = surface_samples(asset.vertices, asset.faces, samples, seed=cfg.seed)[:2]
+    cs_, bs, rs = principal_frame(np.asarray(demo.points, np.float64) * ingested.scale)
+    ct, bt, rt = principal_frame(tp)
+    mesh = trimesh.Trimesh(asset.vertices, asset.faces, process=False)
+    fingers, pts = {}, {}
+    for f, c in ingested.contacts.items():
+        p = ct + bt @ (bs.T @ (np.asarray(c["position"], np.float64) - cs_)) * (rt / rs)
+        on, _, tri = trimesh.proximity.closest_point(mesh, p[None])
+        nrm = mesh.face_normals[tri]
+        fingers[f] = {"position": on, "normal": nrm / np.linalg.norm(nrm, axis=1, keepdims=True), "confidence": np.ones(1)}
+        pts[f] = on
+    cs = ContactSet(asset.name, fingers, object_path, "transfer", {"method": "3d", "demo": os.path.abspath(demo.folder), "k": 1,
+                                                                   "missing": [], "unclustered": [], "members": {f: [1] for f in fingers}})
+    dt = round(time.perf_counter() - t0, 3)
+    return TransferResult(cs.validate(f"object '{asset.name}'", asset), pts, {f: np.ones(1) for f in fingers}, [],
+                          {"render_s": 0.0, "match_s": dt, "total_s": dt})
+
+
+__all__ = ["TransferConfig", "TransferMethod", "MatcherKind", "align_3d", "principal_frame",
+           "Matcher", "Matches", "FlowMatcher", "SiftMatcher", "LoftrMatcher", "load_matcher",
            "transfer_to_object", "carry", "structure_image", "silhouette_alignments"]
 
 

@@ -320,6 +320,37 @@ def test_eval_tables_a_checkpoint_beside_the_data_engine(run, trained, tmp_path,
                    str(tmp_path / "e2"), check=False), "shadow")
 
 
+def test_eval_engine_ablations_adapt_and_verify_the_same_objects_again(run, tmp_path, device):
+    """The paper's data-engine ablations as rows: contacts from 3D matching, one candidate per fingertip."""
+    import json
+
+    from cordex_warp.contacts import ContactSet
+
+    out = str(tmp_path / "abl")
+    r = cordex("eval", "--run", run, "--hand", "inspire", "--out", out, "--split", "val", "--engine-ablations",
+               "--set", "verify.close_steps=10", "--set", "verify.push_steps=10", "--device", device)
+    assert "engine: 3D matching" in r.stdout and "engine: one candidate" in r.stdout
+    s = json.load(open(os.path.join(out, "eval.json")))
+    assert list(s["rows"]) == ["data engine", "engine: 3D matching", "engine: one candidate"]
+    assert s["protocol"]["engine_ablations"] is True
+    for row in s["rows"].values():
+        assert row["all"]["n"] == len(s["objects"]) * 4  # the run's adapt.num grasps per object, every row
+        assert row["all"]["success"] <= row["all"]["stable"]
+    for oid in s["objects"]:
+        own = ContactSet.load(os.path.join(run, "contacts", f"{oid}.json"))
+        k1 = ContactSet.load(os.path.join(out, "engine_k1", "contacts", f"{oid}.json"))
+        three = ContactSet.load(os.path.join(out, "engine_3d", "contacts", f"{oid}.json"))
+        assert set(k1.fingers) == set(own.fingers) and three.meta["method"] == "3d"
+        for f, c in k1.fingers.items():
+            np.testing.assert_array_equal(c["position"], own.fingers[f]["position"][:1])
+        assert all(len(c["confidence"]) == 1 for c in three.fingers.values())
+    from cordex_warp.verify import VerifyResults
+
+    res = VerifyResults.load(os.path.join(out, "engine_3d", "verify.npz"))
+    assert int(np.sum(res.arrays["success"])) == s["rows"]["engine: 3D matching"]["all"]["success"]
+    assert "| engine: one candidate |" in open(os.path.join(out, "table.md")).read()
+
+
 def test_torchrun_trains_one_model_over_several_processes(run, tmp_path):
     import json
 

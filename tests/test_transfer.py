@@ -76,6 +76,36 @@ def test_transfer_finds_the_trigger_on_a_held_out_drill_at_a_random_pose(drill_d
     assert on.max() < 1e-4
 
 
+def test_3d_matching_gives_one_candidate_per_finger_and_moves_with_the_object(drill_demo):
+    """The paper's 3D-matching ablation (``transfer.method=3d``): one candidate per fingertip on the
+    surface; shape alignment is rigid-motion equivariant, so moving the object moves its candidates
+    the same way (an analytic oracle); on the demo's own object it lands near the authored contacts."""
+    import trimesh
+
+    from cordex_warp.demo import DEMO_SEED, Demo, authored_contacts
+    from cordex_warp.objects import generate_object
+    from cordex_warp.transfer import TransferConfig, TransferMethod, transfer_to_object
+
+    folder, ing = drill_demo
+    demo = Demo.load(folder)
+    cfg = TransferConfig(method=TransferMethod.ALIGN_3D)
+    obj = generate_object("drill", HELD_OUT_SEED, 0)
+    target, R, t = _moved(obj, 4)
+    here, there = (transfer_to_object(demo, ing, a, cfg).contacts for a in (obj, target))
+    assert there.meta["method"] == "3d" and set(there.fingers) == set(ing.contacts)
+    for f, c in there.fingers.items():
+        assert c["position"].shape == (1, 3) and c["confidence"].tolist() == [1.0]
+        np.testing.assert_allclose(c["position"], here.fingers[f]["position"] @ R.T + t, atol=1e-4)
+        np.testing.assert_allclose(c["normal"], here.fingers[f]["normal"] @ R.T, atol=1e-3)
+    _, on, _ = trimesh.proximity.closest_point(trimesh.Trimesh(target.vertices, target.faces, process=False),
+                                               np.concatenate([c["position"] for c in there.fingers.values()]))
+    assert on.max() < 1e-4
+    own = generate_object("drill", DEMO_SEED, 0)
+    got = transfer_to_object(demo, ing, own, cfg).contacts.fingers
+    errs = [np.linalg.norm(got[f]["position"][0] - c["position"]) for f, c in authored_contacts(own).items()]
+    assert np.median(errs) < 0.02, errs  # the reconstruction's points, aligned by their principal axes
+
+
 def test_flow_matcher_recovers_a_known_image_motion():
     import cv2
 
@@ -228,6 +258,9 @@ def test_cluster_points_largest_clusters_first_else_the_most_confident_single_po
     C = np.linspace(0.1, 1.0, len(P))
     groups, single = cluster_points(P, C, cfg)
     assert not single and [sorted(g.tolist()) for g in groups] == [list(range(4, 10)), [0, 1, 2]]
+    # K = 1 keeps the first of them: the first candidate of a K = 3 contacts file is what K = 1 gives (eval's ablation)
+    one, _ = cluster_points(P, C, TransferConfig(clusters=1))
+    assert [g.tolist() for g in one] == [groups[0].tolist()]
     # two points that agree with nothing, even at twice eps (the case of a contact seen in two frames)
     P2 = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.03]])
     groups, single = cluster_points(P2, np.array([0.2, 0.7]), cfg)

@@ -8,7 +8,12 @@ verified in Newton like the data engine's (``cordex verify``: six pushes, the fu
 avoidance checks). Success = stable AND functional AND no avoidance contact. Rows: each checkpoint
 (labelled by its variant: the full model, an ablation, the D(R,O) baseline) and the data engine
 itself (the run's adapted grasps of the same objects and their verification: what training learns
-from). Rates come with Wilson 95 % intervals, since counts per category are small.
+from). With ``engine_ablations``, two more rows, the paper's data-engine ablations on the same
+objects: ``engine: 3D matching`` (the contacts from :func:`cordex_warp.transfer.align_3d` instead
+of the 2D transfer) and ``engine: one candidate`` (each fingertip keeps only its first candidate,
+the largest cluster: what the transfer gives with K = 1), each adapted with the run's adapt
+settings and verified with its verify settings, as the run's own grasps were. Rates come with
+Wilson 95 % intervals, since counts per category are small.
 
 Outputs in ``--out``: ``grasps_<label>.npz`` / ``verify_<label>.npz`` (the predicted grasp set and
 its verification, for ``cordex view``), ``table.md``, ``table.csv``, ``chart.png``, ``sheet_<label>_<category>.png``
@@ -41,6 +46,9 @@ class EvalConfig:
     grasps: int = setting(8, min=1, max=10000, help="grasps predicted per observation")
     seed: int = setting(0, min=0, help="seed of the poses, cameras, point picks and latent samples")
     refine: int = setting(0, min=0, max=100000, help="Adapt-energy refinement iterations of every predicted grasp (0: none)")
+    engine_ablations: bool = setting(False, help="also the data engine's ablations on the same objects: contacts from 3D "
+                                     "matching instead of the 2D transfer, and one candidate per fingertip (each adapted "
+                                     "and verified again with the run's settings)")
 
     def __post_init__(self):
         validate(self)
@@ -177,12 +185,71 @@ def evaluate(run: str, hand: str, checkpoints: list[str], out: str, cfg: EvalCon
             cat_of += [o["category"]] * len(res)  # one verdict per grasp of the set (check_for: its SHA-256)
         if cat_of:
             rows["data engine"] = _rates(categories, {k: np.concatenate(v) for k, v in ok.items()}, np.array(cat_of))
+    for kind in ENGINE_ABLATIONS if cfg.engine_ablations else ():
+        rows[ENGINE_ABLATIONS[kind]] = engine_ablation(run, hand, objects, kind, os.path.join(out, f"engine_{kind}"), device,
+                                                       progress, verify_cfg)
     summary = {"run": os.path.abspath(run), "hand": hand, "split": cfg.split, "protocol": to_dict(cfg),
                "checkpoints": dict(zip(labels, map(os.path.abspath, checkpoints))), "categories": categories,
                "objects": [o["id"] for o in objects], "commit": _commit(), "rows": rows, "sheets": sheets,
                "seconds": round(time.perf_counter() - t0, 2)}
     _write_tables(out, summary)
     return summary
+
+
+ENGINE_ABLATIONS = {"3d": "engine: 3D matching", "k1": "engine: one candidate"}
+
+
+def ablated_contacts(run, obj: dict, kind: str, transfer_cfg):
+    """The contacts of a data-engine ablation for one run object (``id``, ``category``, ``path``):
+    ``3d`` aligns the category's ingested demo (the run's ``demos/<category>``) in 3D;
+    ``k1`` keeps the first candidate of each finger of the run's own contacts file."""
+    from cordex_warp.contacts import ContactSet
+    from cordex_warp.demo import Demo, IngestedDemo
+    from cordex_warp.scenes.object_usd import read_object_usd
+    from cordex_warp.transfer import align_3d
+
+    asset = read_object_usd(obj["path"])
+    if kind == "3d":
+        folder = run.path(os.path.join("demos", obj["category"]))
+        if not os.path.isfile(os.path.join(folder, "ingested.json")):
+            raise CordexError(run.root, f"has no ingested demo of '{obj['category']}' (demos/{obj['category']}): the 3D-matching "
+                                        "row needs the run's demos stage")
+        return align_3d(Demo.load(folder), IngestedDemo.load(folder), asset, transfer_cfg, obj["path"]).contacts
+    path = run.path(os.path.join("contacts", f"{obj['id']}.json"))
+    if not os.path.isfile(path):
+        raise CordexError(run.root, f"has no contacts of object '{obj['id']}' (contacts/{obj['id']}.json)")
+    cs = ContactSet.load(path)
+    fingers = {f: {k: np.asarray(v[k])[:1] for k in ("position", "normal", "confidence")} for f, v in cs.fingers.items()}
+    return ContactSet(cs.object_name, fingers, obj["path"], cs.source, {**cs.meta, "k": 1})
+
+
+def engine_ablation(run_path: str, hand: str, objects: list[dict], kind: str, out: str, device, progress=None,
+                    verify_cfg=None) -> dict:
+    """Rates of a data-engine ablation (``kind`` in :data:`ENGINE_ABLATIONS`) on ``objects``: the
+    ablated contacts, grasps adapted with the run's adapt settings, verified with ``verify_cfg``
+    (default: the run's verify settings, as its own grasps were); files in the folder ``out``
+    (``contacts/``, ``grasps.npz``, ``verify.npz``)."""
+    from cordex_warp.adapt import adapt_files
+    from cordex_warp.pipeline import RunSettings
+    from cordex_warp.rundir import RunDir
+    from cordex_warp.verify import VerifyResults, verify_grasp_set
+
+    run = RunDir.open(run_path, create=False)
+    s = RunSettings.build(run.data.get("settings") or {})
+    os.makedirs(os.path.join(out, "contacts"), exist_ok=True)
+    cpaths = []
+    for o in objects:
+        cpaths.append(os.path.join(out, "contacts", f"{o['id']}.json"))
+        ablated_contacts(run, o, kind, s.transfer).save(cpaths[-1])
+    gpath, rpath = os.path.join(out, "grasps.npz"), os.path.join(out, "verify.npz")
+    adapt_files(hand, [o["path"] for o in objects], cpaths, s.adapt.num, gpath, device, s.adapt, progress=progress, restart=True)
+    verify_grasp_set(gpath, rpath, verify_cfg or s.verify, device=device, restart=True, progress=progress)
+    from cordex_warp.grasps import GraspSet
+
+    gs, res = GraspSet.load(gpath), VerifyResults.load(rpath)
+    cat = {o["id"]: o["category"] for o in objects}
+    cat_of = np.array([cat[gs.meta["objects"][i]["id"]] for i in gs.arrays["object_index"]])
+    return _rates(sorted(set(cat.values())), {k: np.asarray(res.arrays[k], bool) for k in ("success", "stable", "functional")}, cat_of)
 
 
 def _contact_sheets(out: str, label: str, grasps_path: str, results_path: str, categories: list[str], cat_of: np.ndarray,
@@ -278,4 +345,4 @@ def _write_tables(out: str, s: dict):
     plt.close(fig)
 
 
-__all__ = ["EvalConfig", "evaluate", "predict_objects", "wilson"]
+__all__ = ["ENGINE_ABLATIONS", "EvalConfig", "ablated_contacts", "engine_ablation", "evaluate", "predict_objects", "wilson"]
