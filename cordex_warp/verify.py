@@ -9,7 +9,10 @@ this frame is as good as the object's); the worlds of a batch may hold different
 with its own collision pieces, mass and inertia, push force, region samples and mesh. Worlds never
 interact, so a grasp's results do not depend on the batch it was verified in (bit for bit on the
 CPU). The solver is Newton's ``SolverMuJoCo`` (MuJoCo Warp backend) with Newton's collision
-pipeline, the step recorded as a CUDA graph on GPUs.
+pipeline (contacts found once per step), the step recorded as a CUDA graph on GPUs;
+``verify.backend=mujoco_warp`` keeps the batch but lets MuJoCo Warp find the contacts itself with
+MuJoCo's collision functions, every substep, as MuJoCo C does (``mujoco_cpu``, one world: the
+cross-check's reference, :mod:`cordex_warp.crosscheck`).
 
 The job (:func:`verify_grasp_set`, and the ``verify`` stage of ``cordex run``) cuts the grasps
 into batches of ``verify.batch`` grasps (4096 on a GPU, 128 on the CPU) that span objects: a grasp
@@ -91,6 +94,7 @@ class VerifyMode(Choice):
 class Backend(Choice):
     WARP = "warp"  # MuJoCo Warp + Newton's collision pipeline, batched
     MUJOCO_CPU = "mujoco_cpu"  # MuJoCo C with its own contacts, one world
+    MUJOCO_WARP = "mujoco_warp"  # MuJoCo Warp with its own contacts (MuJoCo's collision functions), batched
 
 
 class Direction(Choice):
@@ -116,7 +120,8 @@ class VerifyConfig:
     mode: VerifyMode = setting(VerifyMode.SEQUENCE, choices=VerifyMode,
                                help="sequence: one world per grasp, pushes in turn; parallel: one world per grasp and direction")
     backend: Backend = setting(Backend.WARP, choices=Backend, cli=False,
-                               help="warp: MuJoCo Warp + Newton contacts; mujoco_cpu: MuJoCo C, its own contacts (1 world)")
+                               help="warp: MuJoCo Warp + Newton's contacts (once per step); mujoco_warp: MuJoCo Warp with "
+                                    "MuJoCo's own contacts (every substep); mujoco_cpu: MuJoCo C, its own contacts (1 world)")
     directions: tuple = setting(("+x", "+y", "+z", "-x", "-y", "-z"), items=Direction, cli=False,
                                 help="push directions in the object's frame, in order")
     dt: float = setting(0.01, min=0, min_exclusive=True, cli=False, help="s per step")
@@ -341,8 +346,9 @@ class MixedVerifier:
             b.replicate(templates[self.world_object[w]], e - w)
             w = e
         self.model = m = b.finalize(device=self.device)
+        own = cpu or cfg.backend == "mujoco_warp"  # MuJoCo's own contacts, found again every substep
         self.solver = newton.solvers.SolverMuJoCo(
-            m, use_mujoco_contacts=cpu, use_mujoco_cpu=cpu, solver="newton", integrator=cfg.integrator.value, cone=cfg.cone.value,
+            m, use_mujoco_contacts=own, use_mujoco_cpu=cpu, solver="newton", integrator=cfg.integrator.value, cone=cfg.cone.value,
             iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, impratio=cfg.impratio,
             nconmax=cfg.contacts_per_world,
             njmax=4 * cfg.contacts_per_world)
@@ -354,8 +360,8 @@ class MixedVerifier:
                 opt.warn_overflow &= ~int(mjw.OverflowType.LS_ITERATIONS)
             except (ImportError, AttributeError, TypeError):
                 pass
-        self.pipeline = None if cpu else newton.CollisionPipeline(m, deterministic=True)
-        self.contacts = None if cpu else self.pipeline.contacts()
+        self.pipeline = None if own else newton.CollisionPipeline(m, deterministic=True)
+        self.contacts = None if own else self.pipeline.contacts()
         self.states = [m.state(), m.state()]
         self.scratch = m.state()
         self.control = m.control()

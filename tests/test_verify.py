@@ -118,6 +118,18 @@ def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands
     assert r["penetration"][2] == 0.0 and r["penetration"][0] < 0.01
 
 
+def test_mujoco_warp_contacts_judge_the_same_grasps_alike(hands, exported, bar, device):
+    """``verify.backend=mujoco_warp``: the batch simulated with MuJoCo's own contacts (every substep)
+    gives the good grasp, the opened hand and the moved-away hand the verdicts of the default backend."""
+    from cordex_warp.verify import Verifier, VerifyConfig
+
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    r = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 3, VerifyConfig(backend="mujoco_warp"), device=device).run(rp, rq, q)
+    assert r["stable"].tolist() == [True, False, False] and r["success"][0], r["displacement"]
+    assert r["displacement"][2, 0] == pytest.approx(0.25, rel=0.1)  # the free object's reach under the first push
+
+
 # the Inspire's fingers curled (1.2 rad) with the bar just in front of their tips: opening them 25 % swings the
 # index and middle tips into the bar (found by a search with hand_box_clearance), the hand otherwise clear of it
 CURLED_BAR_CENTRE = np.array([-0.0097, -0.0645, 0.1242])
