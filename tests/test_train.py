@@ -349,6 +349,14 @@ def test_eval_engine_ablations_adapt_and_verify_the_same_objects_again(run, tmp_
     res = VerifyResults.load(os.path.join(out, "engine_3d", "verify.npz"))
     assert int(np.sum(res.arrays["success"])) == s["rows"]["engine: 3D matching"]["all"]["success"]
     assert "| engine: one candidate |" in open(os.path.join(out, "table.md")).read()
+    # a run without its demos: refused before anything is written
+    import shutil
+
+    bare = str(tmp_path / "bare")
+    shutil.copytree(run, bare, ignore=shutil.ignore_patterns("demos", "views", "renders", "scenes"))
+    refused(cordex("eval", "--run", bare, "--hand", "inspire", "--out", str(tmp_path / "e3"), "--split", "val",
+                   "--engine-ablations", check=False), "demos")
+    assert not os.path.exists(tmp_path / "e3")
 
 
 def test_torchrun_trains_one_model_over_several_processes(run, tmp_path):

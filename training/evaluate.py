@@ -160,6 +160,8 @@ def evaluate(run: str, hand: str, checkpoints: list[str], out: str, cfg: EvalCon
         p.sample_cfg = from_dict(SampleConfig, p.settings.get("samples", {}), f"{ck} sample settings")
     objects = _objects(run, cfg.split, cats)
     categories = sorted({o["category"] for o in objects})
+    if cfg.engine_ablations:
+        _check_ablation_inputs(run, objects)
     os.makedirs(out, exist_ok=True)  # the inputs checked: nothing is left behind when they are refused
     rows, sheets, t0 = {}, {}, time.perf_counter()
     for p, label in zip(predictors, labels):
@@ -221,6 +223,16 @@ def ablated_contacts(run, obj: dict, kind: str, transfer_cfg):
     cs = ContactSet.load(path)
     fingers = {f: {k: np.asarray(v[k])[:1] for k in ("position", "normal", "confidence")} for f, v in cs.fingers.items()}
     return ContactSet(cs.object_name, fingers, obj["path"], cs.source, {**cs.meta, "k": 1})
+
+
+def _check_ablation_inputs(run_path: str, objects: list[dict]):
+    """The run's files the engine's ablation rows read (each category's ingested demo, each object's
+    contacts), checked before anything is written."""
+    for o in objects:
+        for rel, what in ((os.path.join("demos", o["category"], "ingested.json"), f"ingested demo of '{o['category']}'"),
+                          (os.path.join("contacts", f"{o['id']}.json"), f"contacts of object '{o['id']}'")):
+            if not os.path.isfile(os.path.join(run_path, rel)):
+                raise CordexError(run_path, f"has no {what} ({rel}): --engine-ablations needs the run's demos and contacts stages")
 
 
 def engine_ablation(run_path: str, hand: str, objects: list[dict], kind: str, out: str, device, progress=None,
