@@ -17,8 +17,9 @@ Wilson 95 % intervals, since counts per category are small.
 
 Outputs in ``--out``: ``grasps_<label>.npz`` / ``verify_<label>.npz`` (the predicted grasp set and
 its verification, for ``cordex view``), ``table.md``, ``table.csv``, ``chart.png``, ``sheet_<label>_<category>.png``
-(pictures of predicted grasps, successes first, coloured by the verdict) and ``eval.json`` (the
-protocol, the commit, every count).
+(pictures of predicted grasps, successes first, coloured by the verdict), ``eval.json`` (the
+protocol, the commit, every count) and, with ``engine_ablations``, ``engine_3d/`` and ``engine_k1/``
+(each ablation's ``contacts/``, ``grasps.npz`` and ``verify.npz``).
 """
 
 from __future__ import annotations
