@@ -346,7 +346,10 @@ class MixedVerifier:
             b.replicate(templates[self.world_object[w]], e - w)
             w = e
         self.model = m = b.finalize(device=self.device)
-        own = cpu or cfg.backend == "mujoco_warp"  # MuJoCo's own contacts, found again every substep
+        own = cfg.backend in (Backend.MUJOCO_CPU, Backend.MUJOCO_WARP)  # MuJoCo's own contacts, found again every substep
+        if cfg.backend == Backend.MUJOCO_WARP and len(set(self.world_object.tolist())) > 1:
+            raise CordexError("verify.backend mujoco_warp", "takes the grasps of one object per batch (MuJoCo's own contacts "
+                                                            "are not checked for batches mixing objects); use backend warp")
         self.solver = newton.solvers.SolverMuJoCo(
             m, use_mujoco_contacts=own, use_mujoco_cpu=cpu, solver="newton", integrator=cfg.integrator.value, cone=cfg.cone.value,
             iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, impratio=cfg.impratio,

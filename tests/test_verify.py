@@ -130,6 +130,14 @@ def test_mujoco_warp_contacts_judge_the_same_grasps_alike(hands, exported, bar, 
     assert r["displacement"][2, 0] == pytest.approx(0.25, rel=0.1)  # the free object's reach under the first push
 
 
+def test_mujoco_warp_contacts_refuse_batches_mixing_objects(hands, exported, three_objects, device):
+    from cordex_warp.verify import MixedVerifier, VerifyConfig
+
+    with pytest.raises(CordexError, match="one object per batch"):
+        MixedVerifier(hands["inspire"], exported[("inspire", "usd")], three_objects[:2], [0, 1], VerifyConfig(backend="mujoco_warp"),
+                      device)
+
+
 # the Inspire's fingers curled (1.2 rad) with the bar just in front of their tips: opening them 25 % swings the
 # index and middle tips into the bar (found by a search with hand_box_clearance), the hand otherwise clear of it
 CURLED_BAR_CENTRE = np.array([-0.0097, -0.0645, 0.1242])
