@@ -12,7 +12,7 @@ CPU). The solver is Newton's ``SolverMuJoCo`` (MuJoCo Warp backend) with Newton'
 pipeline (contacts found once per step), the step recorded as a CUDA graph on GPUs;
 ``verify.backend=mujoco_warp`` keeps the batch but lets MuJoCo Warp find the contacts itself with
 MuJoCo's collision functions, every substep, as MuJoCo C does (``mujoco_cpu``, one world: the
-cross-check's reference, :mod:`cordex_warp.crosscheck`).
+cross-check's reference, :mod:`cordex_warp.crosscheck`); its batches hold one object each.
 
 The job (:func:`verify_grasp_set`, and the ``verify`` stage of ``cordex run``) cuts the grasps
 into batches of ``verify.batch`` grasps (4096 on a GPU, 128 on the CPU) that span objects: a grasp
@@ -349,7 +349,8 @@ class MixedVerifier:
         own = cfg.backend in (Backend.MUJOCO_CPU, Backend.MUJOCO_WARP)  # MuJoCo's own contacts, found again every substep
         if cfg.backend == Backend.MUJOCO_WARP and len(set(self.world_object.tolist())) > 1:
             raise CordexError("verify.backend mujoco_warp", "takes the grasps of one object per batch (MuJoCo's own contacts "
-                                                            "are not checked for batches mixing objects); use backend warp")
+                                                            "are not checked for batches mixing objects); the verify job "
+                                                            "batches it so")
         self.solver = newton.solvers.SolverMuJoCo(
             m, use_mujoco_contacts=own, use_mujoco_cpu=cpu, solver="newton", integrator=cfg.integrator.value, cone=cfg.cone.value,
             iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, impratio=cfg.impratio,
@@ -1000,8 +1001,12 @@ def verify_shard(ctx, shard, settings) -> dict:
     where = {(k, i): j for j, (k, i) in enumerate(zip(rows["set"], rows["index"]))}  # (set, grasp index) -> row
     rec = {where[(k, int(i))]: (k, int(i)) for k, s in enumerate(a["sets"]) for i in s.get("record") or []}
     parts, t_sim, t_build, v, v_key = [], 0.0, 0.0, None, None
-    for c in range(0, len(slot), batch):
-        rows_c = np.arange(c, min(c + batch, len(slot)))
+    if cfg.backend == Backend.MUJOCO_WARP:  # MuJoCo's own contacts: each batch holds one object's grasps
+        chunks = [g[i:i + batch] for o in dict.fromkeys(slot.tolist()) for g in [np.nonzero(slot == o)[0]]
+                  for i in range(0, len(g), batch)]
+    else:
+        chunks = [np.arange(c, min(c + batch, len(slot))) for c in range(0, len(slot), batch)]
+    for rows_c in chunks:
         used = list(dict.fromkeys(slot[rows_c].tolist()))  # this batch's objects, in order of first use
         key = tuple(slot[rows_c].tolist())
         if key != v_key:
@@ -1022,7 +1027,8 @@ def verify_shard(ctx, shard, settings) -> dict:
             atomic_savez(path, hand=np.array(hand.name), grasp_index=np.array(gi),
                          object=np.array(os.path.relpath(obj, os.path.dirname(path))), **recd)
         parts.append(res)
-    res = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    back = np.argsort(np.concatenate(chunks), kind="stable")  # the batches' rows back in row order
+    res = {k: np.concatenate([p[k] for p in parts])[back] for k in parts[0]}
     set_of = np.asarray(rows["set"])
     counts = {}
     for k, (s, (gpath, gs, idx)) in enumerate(zip(a["sets"], sets)):

@@ -671,6 +671,27 @@ def test_verify_job_batches_span_objects_and_resumes_with_the_same_results(hands
     assert_same_results({k: a[k] for k in RESULT_KEYS}, {k: out[3][1][k] for k in RESULT_KEYS}, on_cpu)
 
 
+def test_the_verify_job_gives_mujoco_warp_contacts_one_object_per_batch(hands, exported, three_objects, tmp_path, device, on_cpu):
+    """With ``verify.backend=mujoco_warp`` a grasp set spanning objects is verified one object per batch,
+    each grasp as the single-object verifier judges it."""
+    from cordex_warp.verify import Verifier, VerifyConfig, load_results, verify_grasp_set
+
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    pick, objs = [0, 1, 0, 2], [1, 0, 0, 1]
+    gp = _grasp_set_file(tmp_path / "g.npz", h, three_objects, rp[pick], rq[pick], q[pick], objs)
+    cfg = VerifyConfig(**SHORT, backend="mujoco_warp")
+    s = verify_grasp_set(gp, str(tmp_path / "r.npz"), cfg, device=device, batch=4)
+    assert s["grasps"] == 4
+    _, got = load_results(str(tmp_path / "r.npz"))
+    for o in (0, 1):
+        mine = [i for i, x in enumerate(objs) if x == o]
+        p, a = three_objects[o]
+        want = Verifier(h, exported[("inspire", "usd")], p, a, len(mine), cfg, device).run(rp[pick][mine], rq[pick][mine], q[pick][mine])
+        assert got["stable"][mine].tolist() == want["stable"].tolist() and got["failure"][mine].tolist() == want["failure"].tolist()
+        np.testing.assert_allclose(got["displacement"][mine], want["displacement"], atol=1e-6 if on_cpu else 1e-3)
+
+
 def test_verify_shards_pack_whole_objects_into_batches():
     from cordex_warp.verify import pack_sets, verify_shards
 
