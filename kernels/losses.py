@@ -65,6 +65,21 @@ def surface_distance(mesh: wp.uint64, p: wp.vec3):
 
 
 @wp.func
+def closest_candidate(mesh: wp.uint64, point_pos: wp.array2d(dtype=wp.vec3), n: int, start: int, end: int,
+                      cand_idx: wp.array(dtype=wp.int32)):
+    """The hand point index among ``cand_idx[start:end]`` (a finger's contact candidates) of grasp
+    ``n`` closest to the surface (the first of equals); -1 where the finger has none."""
+    best = float(MAX_QUERY)
+    best_i = int(-1)
+    for i in range(start, end):
+        d = surface_distance(mesh, point_pos[n, cand_idx[i]])
+        if d < best:
+            best = d
+            best_i = cand_idx[i]
+    return best_i
+
+
+@wp.func
 def signed_distance(mesh: wp.uint64, p: wp.vec3):
     """Distance to the surface, negative inside (winding-number sign, robust on watertight meshes)."""
     q = wp.mesh_query_point_sign_winding_number(mesh, p, MAX_QUERY, 2.0, 0.5)
@@ -406,13 +421,7 @@ def _touch_select(
     n, f = wp.tid()
     best_i = int(-1)
     if obj_sel[n, f] < 0:  # a finger without a target
-        mesh = mesh_ids[grasp_object[n]]
-        best = float(MAX_QUERY)
-        for i in range(cand_start[f], cand_start[f + 1]):
-            d = surface_distance(mesh, point_pos_detached[n, cand_idx[i]])
-            if d < best:
-                best = d
-                best_i = cand_idx[i]
+        best_i = closest_candidate(mesh_ids[grasp_object[n]], point_pos_detached, n, cand_start[f], cand_start[f + 1], cand_idx)
     touch_sel[n, f] = best_i
 
 
@@ -776,8 +785,9 @@ def _finger_distances(
     if k >= 0:
         target[n, f] = wp.length(h - cand_pos[o, f, k])
     best = float(MAX_QUERY)
-    for i in range(cand_start[f], cand_start[f + 1]):
-        best = wp.min(best, surface_distance(mesh, point_pos[n, cand_idx[i]]))
+    c = closest_candidate(mesh, point_pos, n, cand_start[f], cand_start[f + 1], cand_idx)
+    if c >= 0:
+        best = surface_distance(mesh, point_pos[n, c])
     contact[n, f] = best
 
 
