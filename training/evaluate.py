@@ -205,23 +205,18 @@ ENGINE_ABLATIONS = {"3d": "engine: 3D matching", "k1": "engine: one candidate"}
 def ablated_contacts(run, obj: dict, kind: str, transfer_cfg):
     """The contacts of a data-engine ablation for one run object (``id``, ``category``, ``path``):
     ``3d`` aligns the category's ingested demo (the run's ``demos/<category>``) in 3D;
-    ``k1`` keeps the first candidate of each finger of the run's own contacts file."""
+    ``k1`` keeps the first candidate of each finger of the run's own contacts file
+    (:func:`_check_ablation_inputs` says whether the run has them)."""
     from cordex_warp.contacts import ContactSet
     from cordex_warp.demo import Demo, IngestedDemo
     from cordex_warp.scenes.object_usd import read_object_usd
     from cordex_warp.transfer import align_3d
 
-    asset = read_object_usd(obj["path"])
     if kind == "3d":
         folder = run.path(os.path.join("demos", obj["category"]))
-        if not os.path.isfile(os.path.join(folder, "ingested.json")):
-            raise CordexError(run.root, f"has no ingested demo of '{obj['category']}' (demos/{obj['category']}): the 3D-matching "
-                                        "row needs the run's demos stage")
-        return align_3d(Demo.load(folder), IngestedDemo.load(folder), asset, transfer_cfg, obj["path"]).contacts
-    path = run.path(os.path.join("contacts", f"{obj['id']}.json"))
-    if not os.path.isfile(path):
-        raise CordexError(run.root, f"has no contacts of object '{obj['id']}' (contacts/{obj['id']}.json)")
-    cs = ContactSet.load(path)
+        return align_3d(Demo.load(folder), IngestedDemo.load(folder), read_object_usd(obj["path"]), transfer_cfg,
+                        obj["path"]).contacts
+    cs = ContactSet.load(run.path(os.path.join("contacts", f"{obj['id']}.json")))
     fingers = {f: {k: np.asarray(v[k])[:1] for k in ("position", "normal", "confidence")} for f, v in cs.fingers.items()}
     return ContactSet(cs.object_name, fingers, obj["path"], cs.source, {**cs.meta, "k": 1})
 
@@ -243,10 +238,12 @@ def engine_ablation(run_path: str, hand: str, objects: list[dict], kind: str, ou
     (default: the run's verify settings, as its own grasps were); files in the folder ``out``
     (``contacts/``, ``grasps.npz``, ``verify.npz``)."""
     from cordex_warp.adapt import adapt_files
+    from cordex_warp.grasps import GraspSet
     from cordex_warp.pipeline import RunSettings
     from cordex_warp.rundir import RunDir
     from cordex_warp.verify import VerifyResults, verify_grasp_set
 
+    _check_ablation_inputs(run_path, objects)
     run = RunDir.open(run_path, create=False)
     s = RunSettings.build(run.data.get("settings") or {})
     os.makedirs(os.path.join(out, "contacts"), exist_ok=True)
@@ -257,8 +254,6 @@ def engine_ablation(run_path: str, hand: str, objects: list[dict], kind: str, ou
     gpath, rpath = os.path.join(out, "grasps.npz"), os.path.join(out, "verify.npz")
     adapt_files(hand, [o["path"] for o in objects], cpaths, s.adapt.num, gpath, device, s.adapt, progress=progress, restart=True)
     verify_grasp_set(gpath, rpath, verify_cfg or s.verify, device=device, restart=True, progress=progress)
-    from cordex_warp.grasps import GraspSet
-
     gs, res = GraspSet.load(gpath), VerifyResults.load(rpath)
     cat = {o["id"]: o["category"] for o in objects}
     cat_of = np.array([cat[gs.meta["objects"][i]["id"]] for i in gs.arrays["object_index"]])
