@@ -99,6 +99,16 @@ class AdaptConfig:
     designated_weight: float = setting(1.0, min=0, min_exclusive=True, cli=False,
                                        help="the contact prior of each object's designated fingers counts this many times "
                                             "that of the other fingers with targets")
+    # A demonstration's five-finger layout may be out of the robot hand's reach together (the aerosol can's:
+    # index on the actuator, the others 6-13 cm lower): with a quadratic prior the hand settles between
+    # the targets and the designated finger misses its region. Measured (benchmarks/NOTES_adapt.md, 8
+    # grasps x 9 categories): at 0.02 the aerosol can 0 -> 3-8 / 8, Shadow 13 -> 16-25 / 72 on the default
+    # objects, Inspire unchanged; on held-out objects neither hand gains (19 -> 20, 12 -> 13): off by default
+    prior_scale: float | None = setting(None, min=0, min_exclusive=True, cli=False,
+                                        help="m: the prior of the fingers that are not designated is quadratic within "
+                                             "this of their target and logarithmic beyond (s (1 + log(x / s)), s its "
+                                             "square): a pull fading as 1 / distance, so that a target out of reach gives "
+                                             "way to the designated fingers' (none: quadratic, as the paper)")
     objects_per_shard: int = setting(16, min=1, cli=False, help="objects adapted together in one launch (one shard of the job)")
     allow_missing: bool = setting(False, help="go on when a contacts file marks a designated finger as missing (the "
                                   "transfer found no correspondence for it): it gets no target")
@@ -174,13 +184,14 @@ class Adapter:
         self.objects = ObjectBatch.from_assets(self.assets, self.device, self.cfg.num_samples, self.cfg.seed)
         pos, nrm, cdf, count, cs, ci = _candidate_tables(hand, self.contact_sets, [a.name for a in self.assets], self.cfg.contact_segments)
         self.cand_host = (pos, nrm, cdf, count)
-        self.cand_weight = np.ones(pos.shape[:2])  # (O, F) prior weight per object and finger
+        designated = np.zeros(pos.shape[:2], bool)  # (O, F)
         for o, a in enumerate(self.assets):
-            for f in a.designated_fingers:
-                if f in hand.fingers:
-                    self.cand_weight[o, hand.fingers.index(f)] = self.cfg.designated_weight
+            designated[o, [hand.fingers.index(f) for f in a.designated_fingers if f in hand.fingers]] = True
+        self.cand_weight = np.where(designated, self.cfg.designated_weight, 1.0)  # (O, F) prior weight per object and finger
+        # (O, F) m^2: the robust scale of each finger's prior (0: quadratic; the designated fingers' always)
+        self.cand_scale = np.where(designated | (self.cfg.prior_scale is None), 0.0, (self.cfg.prior_scale or 0.0) ** 2)
         self.model = EnergyModel.build(hand, self.hand_arrays, self.objects, pos, nrm, self.weights, self.cfg.alpha, self.cand_weight,
-                                       self.cfg.fc_palm, self.cfg.fc_length, self.cfg.pregrasp_fraction, cs, ci)
+                                       self.cfg.fc_palm, self.cfg.fc_length, self.cfg.pregrasp_fraction, cs, ci, self.cand_scale)
         dev = self.device
         self.obj_cdf = wp.array(cdf.astype(np.float32), dtype=float, device=dev)
         self.obj_count = wp.array(count, dtype=wp.int32, device=dev)

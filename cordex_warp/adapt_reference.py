@@ -141,7 +141,7 @@ class TorchEnergy:
 
     def __init__(self, hand, vertices, faces, samples, cand_pos, cand_normal, weights: dict, alpha: float,
                  device="cpu", dtype=torch.float64, cand_weight=None, palm_weight: float = 1.0, fc_length: float = 0.05,
-                 pre_fraction: float = 0.25, touch_start=None, touch_idx=None):
+                 pre_fraction: float = 0.25, touch_start=None, touch_idx=None, cand_scale=None):
         self.hand, self.device, self.dtype = hand, torch.device(device), dtype
         self.fk = TorchFK(hand, self.device, dtype)
         self.meshes = [TorchMesh(v, f, self.device, dtype) for v, f in zip(vertices, faces)]
@@ -149,6 +149,7 @@ class TorchEnergy:
         self.samples = t(samples)  # (O, S, 3)
         self.cand_pos, self.cand_normal = t(cand_pos), t(cand_normal)
         self.cand_weight = t(np.ones(np.shape(cand_pos)[:2]) if cand_weight is None else cand_weight)  # (O, F)
+        self.cand_scale = t(np.zeros(np.shape(cand_pos)[:2]) if cand_scale is None else cand_scale)  # (O, F) m^2, 0: quadratic
         self.weights = t([weights[k] for k in TERMS])
         self.alpha = alpha
         self.palm_point, self.palm_weight, self.fc_length = palm_point(hand), float(palm_weight), float(fc_length)
@@ -197,7 +198,10 @@ class TorchEnergy:
         o = self.cand_pos[grasp_object[:, None], fidx, k]
         on = self.cand_normal[grasp_object[:, None], fidx, k]
         w = self.cand_weight[grasp_object[:, None], fidx]
-        prior = torch.where(has, w * (((h - o) ** 2).sum(-1) + self.alpha * (1 - (nh * on).sum(-1))), torch.zeros_like(stab[:, None])).sum(1)
+        quad = ((h - o) ** 2).sum(-1) + self.alpha * (1 - (nh * on).sum(-1))
+        s = self.cand_scale[grasp_object[:, None], fidx]
+        quad = torch.where((s > 0) & (quad > s), s * (1 + torch.log(quad.clamp(min=1e-30) / s.clamp(min=1e-30))), quad)
+        prior = torch.where(has, w * quad, torch.zeros_like(stab[:, None])).sum(1)
         aux_pts = x[:, self.sl["aux"]]
         aux = self._per_object(grasp_object, aux_pts, TorchMesh.distance).mean(1) if aux_pts.shape[1] else torch.zeros_like(stab)
         joint = (torch.relu(q - torch.as_tensor(self.hand.upper, dtype=self.dtype, device=self.device))

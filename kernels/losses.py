@@ -7,7 +7,10 @@ All terms are per grasp, written into ``terms[n, t]`` (see ``TERMS``) and differ
   finger's weight on its object (1, or ``designated_weight`` for the object's designated fingers), ``h`` the
   finger's resolved hand contact point, ``n_h`` its *inward* normal (minus the outward normal of
   the finger surface, so a perfect contact has ``n_h = n_o``), ``o``/``n_o`` the resolved object
-  candidate and its outward normal;
+  candidate and its outward normal; where the finger has a robust scale ``s`` (``prior_scale``
+  squared, for the fingers not designated) its bracket ``x`` counts ``s (1 + log(x / s))`` where ``x > s``:
+  quadratic near the target, a pull fading as 1 / distance beyond, so that a target out of reach stops
+  dragging the hand;
 * ``stab``   sum over fingers of the distance of ``h`` to the nearest object surface point;
 * ``aux``    mean distance of the auxiliary (palm) points to the nearest surface point;
 * ``joint``  L1 violation of the joint limits;
@@ -124,6 +127,7 @@ def _contact_terms(
     cand_pos: wp.array3d(dtype=wp.vec3),
     cand_normal: wp.array3d(dtype=wp.vec3),
     cand_weight: wp.array2d(dtype=float),
+    cand_scale: wp.array2d(dtype=float),
     alpha: float,
     # Data in:
     grasp_object: wp.array(dtype=wp.int32),
@@ -143,7 +147,11 @@ def _contact_terms(
     if k >= 0:
         d = h - cand_pos[o, f, k]
         nh = -point_normal[n, hp]
-        wp.atomic_add(terms, n, T_PRIOR, cand_weight[o, f] * (wp.dot(d, d) + alpha * (1.0 - wp.dot(nh, cand_normal[o, f, k]))))
+        x = wp.dot(d, d) + alpha * (1.0 - wp.dot(nh, cand_normal[o, f, k]))
+        s = cand_scale[o, f]
+        if s > 0.0 and x > s:  # robust beyond the scale: s (1 + log(x / s)), a pull fading as 1 / distance
+            x = s * (1.0 + wp.log(x / s))
+        wp.atomic_add(terms, n, T_PRIOR, cand_weight[o, f] * x)
 
 
 @wp.kernel
@@ -507,6 +515,7 @@ class EnergyModel:
     cand_pos: wp.array  # (O, F, K) object candidates per finger
     cand_normal: wp.array
     cand_weight: wp.array  # (O, F) prior weight of each finger on each object
+    cand_scale: wp.array  # (O, F) m^2: the robust prior's scale of each finger on each object (0: quadratic)
     weights: wp.array  # (len(TERMS),)
     alpha: float
     aux_start: int
@@ -528,10 +537,11 @@ class EnergyModel:
     def build(hand_model, hand: HandArrays, objects, cand_pos: np.ndarray, cand_normal: np.ndarray,
               weights: dict, alpha: float, cand_weight: np.ndarray | None = None, palm_weight: float = 1.0,
               fc_length: float = 0.05, pre_fraction: float = 0.25, touch_start: np.ndarray | None = None,
-              touch_idx: np.ndarray | None = None) -> "EnergyModel":
+              touch_idx: np.ndarray | None = None, cand_scale: np.ndarray | None = None) -> "EnergyModel":
         """``touch_start``, ``touch_idx``: the fingers' contact candidates for the touch term (finger f's are
         ``touch_idx[touch_start[f]:touch_start[f + 1]]``, global point indices); default: every contact
-        candidate of each finger."""
+        candidate of each finger. ``cand_scale`` (O, F), m^2: where positive, that finger's prior on that
+        object is robust (``s (1 + log(x / s))`` of its quadratic ``x`` where ``x > s``); default: quadratic everywhere."""
         dev = hand.device
         if touch_start is None or touch_idx is None:
             sl = hand_model.point_slices["contact"]
@@ -552,6 +562,8 @@ class EnergyModel:
             cand_normal=wp.array(cand_normal.astype(np.float32), dtype=wp.vec3, device=dev),
             cand_weight=wp.array((np.ones(cand_pos.shape[:2]) if cand_weight is None else cand_weight).astype(np.float32),
                                  dtype=float, device=dev),
+            cand_scale=wp.array((np.zeros(cand_pos.shape[:2]) if cand_scale is None else cand_scale).astype(np.float32),
+                                dtype=float, device=dev),
             weights=wp.array(np.array([weights[t] for t in TERMS], np.float32), dtype=float, device=dev),
             alpha=float(alpha), aux_start=sl_aux.start, num_aux=sl_aux.stop - sl_aux.start,
             sphere_start=sl_sph.start, num_spheres=sl_sph.stop - sl_sph.start,
@@ -674,8 +686,8 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
     wp.launch(_detach_vec3, dim=d.fk.point_pos.shape, inputs=[d.fk.point_pos], outputs=[d.point_pos_detached], device=dev,
               record_tape=False)
     wp.launch(_contact_terms, dim=(n, m.num_fingers),
-              inputs=[o.mesh_ids, m.cand_pos, m.cand_normal, m.cand_weight, m.alpha, d.grasp_object, d.hand_sel, d.obj_sel,
-                      d.fk.point_pos, d.fk.point_normal], outputs=[d.terms], device=dev)
+              inputs=[o.mesh_ids, m.cand_pos, m.cand_normal, m.cand_weight, m.cand_scale, m.alpha, d.grasp_object, d.hand_sel,
+                      d.obj_sel, d.fk.point_pos, d.fk.point_normal], outputs=[d.terms], device=dev)
     if m.num_aux:
         wp.launch(_aux_terms, dim=(n, m.num_aux), inputs=[o.mesh_ids, m.aux_start, 1.0 / m.num_aux, d.grasp_object, d.fk.point_pos],
                   outputs=[d.terms], device=dev)

@@ -56,16 +56,22 @@ def _torch(ad):
     o = ad.objects
     return TorchEnergy(ad.hand, o.vertices, o.faces, o.samples.numpy(), ad.cand_host[0], ad.cand_host[1], ad.weights, ad.cfg.alpha,
                        cand_weight=ad.cand_weight, palm_weight=ad.cfg.fc_palm, fc_length=ad.cfg.fc_length,
-                       pre_fraction=ad.cfg.pregrasp_fraction, touch_start=ad._cand_start_host, touch_idx=ad._cand_idx_host)
+                       pre_fraction=ad.cfg.pregrasp_fraction, touch_start=ad._cand_start_host, touch_idx=ad._cand_idx_host,
+                       cand_scale=ad.cand_scale)
 
 
-@pytest.mark.parametrize("name,designated_weight", [("inspire", 1.0), ("shadow", 1.0), ("inspire", 4.0)])
-def test_energy_and_gradients_match_torch_reference(hands, drill, name, designated_weight, device):
+@pytest.mark.parametrize("name,designated_weight,prior_scale", [("inspire", 1.0, None), ("shadow", 1.0, None), ("inspire", 4.0, None),
+                                                              ("shadow", 2.0, 0.01)])
+def test_energy_and_gradients_match_torch_reference(hands, drill, name, designated_weight, prior_scale, device):
     spray = generate_object("spray_bottle", 0, 1)
-    ad = Adapter(hands[name], [drill, spray], [from_regions(drill), from_regions(spray)], device,
-                 AdaptConfig(num_samples=256, seed=3, designated_weight=designated_weight,
+    # with a robust scale, the drill's every finger gets a target (the fingers not designated: the robust prior)
+    drill_contacts = from_regions(drill, fingers=hands[name].fingers if prior_scale else None)
+    ad = Adapter(hands[name], [drill, spray], [drill_contacts, from_regions(spray)], device,
+                 AdaptConfig(num_samples=256, seed=3, designated_weight=designated_weight, prior_scale=prior_scale,
                              weights={"fc": 300.0, "pre": 3000.0, "touch": 1000.0}, fc_palm=1.5))
     assert ad.cand_weight.max() == designated_weight and ad.cand_weight.min() == 1.0
+    # the designated fingers' prior stays quadratic
+    assert (ad.cand_scale[ad.cand_weight == designated_weight] == 0).all() and ((ad.cand_scale > 0).any() == bool(prior_scale))
     obj, rp, rq, q, hs, osel = _state(ad, 3)
     # off the joint limits, where the limit term and the pre-grasp's clamp have kinks (no single gradient)
     q = np.clip(q, hands[name].lower + 1e-4, hands[name].upper - 1e-4)
@@ -78,7 +84,8 @@ def test_energy_and_gradients_match_torch_reference(hands, drill, name, designat
     tt = tt.detach().numpy()
     assert (terms[:, TERMS.index("pen")] > 0).any() and (terms[:, TERMS.index("prior")] > 0).all()
     assert (terms[:, TERMS.index("fc")] > 0).all() and (terms[:, TERMS.index("pre")] > 0).any()
-    assert (terms[:, TERMS.index("touch")] > 0).all()  # the drill's and the spray bottle's free fingers
+    touch = terms[:, TERMS.index("touch")] > 0  # the free fingers (on the drill, none when every finger has a target)
+    assert touch.all() if prior_scale is None else touch[obj == 1].all()
     scale = np.abs(tt).max(0) + 1e-9
     assert np.all(np.abs(terms - tt) <= 1e-4 * scale + 1e-7)
     np.testing.assert_allclose(total, ref.total(torch.tensor(tt)).numpy(), rtol=1e-4)
@@ -165,6 +172,22 @@ def test_contact_prior_alone_reaches_the_targets(hands, name, device):
     target = np.nanmax(r["target_distance"], axis=1)
     assert np.median(target) < 0.004
 
+
+def test_robust_prior_lets_an_unreachable_layout_give_way_to_the_designated_finger(hands, drill, device):
+    """The drill's index on the trigger, the other four fingers' targets 15 cm below it (out of reach
+    together): with the quadratic prior the hand settles between the targets and the index ends far
+    from its own; with ``prior_scale`` the far targets stop pulling and the index reaches the trigger."""
+    h = hands["inspire"]
+    idx = from_regions(drill).fingers["index"]
+    far = {f: {"position": idx["position"][:1] + np.array([0.0, 0.0, -0.15]), "normal": idx["normal"][:1], "confidence": np.ones(1)}
+           for f in h.fingers if f != "index"}
+    cs = ContactSet(drill.name, {"index": idx, **far})
+    index = {}
+    for scale in (None, 0.01):
+        r = Adapter(h, [drill], [cs], device, AdaptConfig(num_samples=256, iterations=150, seed=1, oversample=1,
+                                                          prior_scale=scale)).run(4)
+        index[scale] = np.median(r["target_distance"][:, h.fingers.index("index")])
+    assert index[None] > 0.05 and index[0.01] < 0.3 * index[None]
 
 def test_contacts_from_regions(drill, tmp_path):
     cs = from_regions(drill, k=3)
