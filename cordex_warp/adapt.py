@@ -189,7 +189,7 @@ class Adapter:
             designated[o, [hand.fingers.index(f) for f in a.designated_fingers if f in hand.fingers]] = True
         self.cand_weight = np.where(designated, self.cfg.designated_weight, 1.0)  # (O, F) prior weight per object and finger
         # (O, F) m^2: the robust scale of each finger's prior (0: quadratic; the designated fingers' always)
-        self.cand_scale = np.where(designated | (self.cfg.prior_scale is None), 0.0, (self.cfg.prior_scale or 0.0) ** 2)
+        self.cand_scale = np.where(designated, 0.0, 0.0 if self.cfg.prior_scale is None else self.cfg.prior_scale ** 2)
         self.model = EnergyModel.build(hand, self.hand_arrays, self.objects, pos, nrm, self.weights, self.cfg.alpha, self.cand_weight,
                                        self.cfg.fc_palm, self.cfg.fc_length, self.cfg.pregrasp_fraction, cs, ci, self.cand_scale)
         dev = self.device

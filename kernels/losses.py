@@ -71,7 +71,8 @@ def surface_distance(mesh: wp.uint64, p: wp.vec3):
 def closest_candidate(mesh: wp.uint64, point_pos: wp.array2d(dtype=wp.vec3), n: int, start: int, end: int,
                       cand_idx: wp.array(dtype=wp.int32)):
     """The hand point index among ``cand_idx[start:end]`` (a finger's contact candidates) of grasp
-    ``n`` closest to the surface (the first of equals); -1 where the finger has none."""
+    ``n`` closest to the surface (the first of equals) and its distance; -1 and ``MAX_QUERY`` where
+    the finger has none."""
     best = float(MAX_QUERY)
     best_i = int(-1)
     for i in range(start, end):
@@ -79,7 +80,7 @@ def closest_candidate(mesh: wp.uint64, point_pos: wp.array2d(dtype=wp.vec3), n: 
         if d < best:
             best = d
             best_i = cand_idx[i]
-    return best_i
+    return best_i, best
 
 
 @wp.func
@@ -413,7 +414,7 @@ def _pregrasp_q(
     q_pre[n, j] = wp.clamp(v + fraction * close_mask[j] * (open_pose[j] - v), lower[j], upper[j])
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def _touch_select(
     # Model:
     mesh_ids: wp.array(dtype=wp.uint64),
@@ -429,7 +430,7 @@ def _touch_select(
     n, f = wp.tid()
     best_i = int(-1)
     if obj_sel[n, f] < 0:  # a finger without a target
-        best_i = closest_candidate(mesh_ids[grasp_object[n]], point_pos_detached, n, cand_start[f], cand_start[f + 1], cand_idx)
+        best_i, _ = closest_candidate(mesh_ids[grasp_object[n]], point_pos_detached, n, cand_start[f], cand_start[f + 1], cand_idx)
     touch_sel[n, f] = best_i
 
 
@@ -766,7 +767,7 @@ def _max_hand_in_object(
         wp.atomic_max(depth_max, n, depth)
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def _finger_distances(
     # Model:
     mesh_ids: wp.array(dtype=wp.uint64),
@@ -796,10 +797,7 @@ def _finger_distances(
     target[n, f] = -1.0
     if k >= 0:
         target[n, f] = wp.length(h - cand_pos[o, f, k])
-    best = float(MAX_QUERY)
-    c = closest_candidate(mesh, point_pos, n, cand_start[f], cand_start[f + 1], cand_idx)
-    if c >= 0:
-        best = surface_distance(mesh, point_pos[n, c])
+    _, best = closest_candidate(mesh, point_pos, n, cand_start[f], cand_start[f + 1], cand_idx)
     contact[n, f] = best
 
 
