@@ -16,7 +16,8 @@ default AdaptConfig, ``--iterations``, ``--oversample``); "ok" = every designate
 2 mm of the surface with < 1 mm interpenetration; the batched Newton verification (default D(R,O)
 protocol) of the grasps and of two bad controls of each (the hand fully opened at the same root
 pose; the grasp moved 5 cm further from the object's centre), with the successes under several
-initial-penetration limits; with
+initial-penetration limits, and where the grasps were lost (designated fingers on their region at the
+grasp as given, then lost while the hand closed; objects moved over 1 cm by the closing); with
 ``--reference-substeps S`` also the stable flags of MuJoCo C (its own collision detection, one
 grasp at a time, S substeps per step: ``cordex_warp.crosscheck.simulate_reference``, what
 ``cordex crosscheck`` runs on a results file) as an independent check. This is an evaluation, not a timed
@@ -122,6 +123,13 @@ def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None
            # initial penetration (mm) of the grasps judged successful, adapted and opened, for choosing a limit
            "success_penetration_mm": np.round(pen[g][res["success"][g]] * 1000, 2).tolist(),
            "opened_success_penetration_mm": np.round(pen[o][res["success"][o]] * 1000, 2).tolist()}
+    # where the grasps were lost: the designated fingers on the functional region at the grasp as given
+    # (before any step), then not after the closing; the object moved by the closing itself
+    des = [h.fingers.index(f) for f in a.designated_fingers if f in h.fingers]
+    at_grasp = np.all(res["grasp_finger_distance"][g][:, des] <= v.cfg.functional_epsilon, axis=1)
+    moved = res["closing_displacement"][g]
+    row.update(functional_at_grasp=int(at_grasp.sum()), lost_in_closing=int((at_grasp & ~res["functional"][g]).sum()),
+               moved_in_closing=int((moved > 0.01).sum()), closing_moved_mm=float(np.median(moved) * 1000))
     for lim in (1, 2, 3, 5):
         row[f"success_pen{lim}"] = int((res["success"][g] & (pen[g] <= lim * 1e-3)).sum())
         row[f"opened_success_pen{lim}"] = int((res["success"][o] & (pen[o] <= lim * 1e-3)).sum())
@@ -186,11 +194,14 @@ def main():
                 args.object_index = index
                 rows.append(evaluate(hn, cat, args, folder, obj))
                 print(json.dumps({k: v for k, v in rows[-1].items() if k != "failure"}), flush=True)
-    cols = ["ok", "stable", "ejected", "success", "opened_success", "away_success", "success_pen2", "opened_success_pen2"]
+    cols = ["ok", "func_at_grasp", "lost_closing", "moved_closing", "stable", "ejected", "success", "opened_success",
+            "away_success", "success_pen2", "opened_success_pen2"]
     cols += ["reference_stable", "both_stable", "agree"] if args.reference_substeps else []
     print(f"\ncommit {git_commit()}, {args.grasps} grasps per category, {args.iterations} iterations, "
           f"oversample {args.oversample or 'default'}, contacts {args.contacts}")
     print(f"{'hand':8s} {'object':22s} " + " ".join(f"{c:>14s}" for c in cols))
+    for r in rows:
+        r.update(func_at_grasp=r["functional_at_grasp"], lost_closing=r["lost_in_closing"], moved_closing=r["moved_in_closing"])
     for r in rows:
         print(f"{r['hand']:8s} {r['object'][:22]:22s} " + " ".join(f"{r[c]:14.2f}" if isinstance(r[c], float) else f"{r[c]:14d}" for c in cols))
     for hn in args.hands.split(","):
@@ -198,7 +209,9 @@ def main():
         print(f"{hn}: success {sum(r['success'] for r in sel)} / {sum(r['grasps'] for r in sel)}, opened controls judged "
               f"successful {sum(r['opened_success'] for r in sel)}, moved away {sum(r['away_success'] for r in sel)}; "
               + ", ".join(f"<= {k} mm: {sum(r[f'success_pen{k}'] for r in sel)} vs {sum(r[f'opened_success_pen{k}'] for r in sel)}"
-                          for k in (1, 2, 3, 5)) + f", mean ok {np.mean([r['ok'] for r in sel]):.2f}")
+                          for k in (1, 2, 3, 5)) + f", mean ok {np.mean([r['ok'] for r in sel]):.2f}; designated fingers on "
+              f"their region at the grasp {sum(r['functional_at_grasp'] for r in sel)}, of which lost while closing "
+              f"{sum(r['lost_in_closing'] for r in sel)}; object moved > 1 cm by the closing {sum(r['moved_in_closing'] for r in sel)}")
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"commit": git_commit(), "date": time.strftime("%Y-%m-%d"), "args": vars(args) | {"device": str(args.device)},

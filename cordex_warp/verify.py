@@ -53,6 +53,11 @@ functional region after closing (NaN without one), ``avoid_distance`` (N,) m (cl
 of the hand to an avoidance region, NaN without one), ``failure`` (N,) str ("" on success).
 Version 1 files have no ``ejected``: it is derived on loading from their ``displacement`` and
 recorded protocol (their ``failure`` stays as written, without "ejected").
+:meth:`MixedVerifier.run` also returns, not saved: ``start_opening`` (N, dof), the fraction each joint
+started opened; ``grasp_finger_distance`` (N, F) m, each finger to the functional region at the grasp
+as given, before any step (beside ``finger_distance``, it tells a grasp that missed the region from one
+that reached it and lost it while closing); ``closing_displacement`` (N,) m, how far the object moved
+while the hand closed (the pushes are measured from where it ended).
 
 Recordings (``.npz``): ``time`` (T,), ``link_pose`` (T, L, 7) and ``object_pose`` (T, 7), pos +
 wxyz in the object's initial frame (the grasp set's frame), ``hand`` and ``object`` (path
@@ -616,7 +621,9 @@ class MixedVerifier:
         self.scratch.joint_q.assign(Qg.reshape(-1).astype(np.float32))
         newton.eval_fk(m, self.scratch.joint_q, self.scratch.joint_qd, self.scratch)
         # both ways; the hand-in-object depth is >= 0
-        pen = np.maximum(-self._proximity(self.scratch)[:, SET_SURFACE, -1], self._hand_in_object(self.scratch))
+        prox0 = self._proximity(self.scratch)
+        pen = np.maximum(-prox0[:, SET_SURFACE, -1], self._hand_in_object(self.scratch))
+        grasp_finger_d = prox0[:, SET_FUNCTIONAL, :-1].astype(np.float64)  # before any step: where the grasp put the fingers
 
         # reset: opened hand, object at rest, drive targets, solver warm start
         Q0 = self._world_q(rp, rq, q_start)
@@ -643,8 +650,10 @@ class MixedVerifier:
         hook = on_step if rec_worlds else None
         if hook:
             on_step()
+        start = self._object_pose(s0)
         self._steps(cfg.close_steps, hook)
         closed = self._object_pose(s0)
+        closing_disp = np.linalg.norm(closed[:, :3] - start[:, :3], axis=1)
         prox = self._proximity(s0)
         finger_d = prox[:, SET_FUNCTIONAL, :-1].astype(np.float64)
         avoid_d = prox[:, SET_AVOID, -1].astype(np.float64)
@@ -678,8 +687,13 @@ class MixedVerifier:
             rot = np.stack([rot[idx + c, c] for c in range(self.num_dirs)], 1)
             avoid_d = avoid_d.reshape(self.num_grasps, rep).min(1)
             finger_d, pen, opening = finger_d[idx], pen[idx], opening[idx]
+            grasp_finger_d, closing_disp = grasp_finger_d[idx], closing_disp[idx]
         out = self._judge(self.grasp_object[:n], disp[:n], rot[:n], pen[:n], finger_d[:n], avoid_d[:n])
-        out["start_opening"] = opening[:n]  # (n, dof): the fraction each joint started opened (not saved)
+        # not saved in results files: where a grasp was lost (benchmarks/eval_grasps.py reports them)
+        out["start_opening"] = opening[:n]  # (n, dof): the fraction each joint started opened
+        has_fn = np.array([self.object_has_set[o][SET_FUNCTIONAL] for o in self.grasp_object[:n]], bool)
+        out["grasp_finger_distance"] = region_distance(grasp_finger_d[:n], has_fn)  # (n, F) m, at the grasp as given
+        out["closing_displacement"] = closing_disp[:n]  # (n,) m: how far the object moved while the hand closed
         if rec_worlds:
             out["recordings"] = {w // rep: self._recording(np.array(frames[w]), rp[w], rq[w]) for w in rec_worlds}
         return out
@@ -748,6 +762,12 @@ def failure_array(failure) -> np.ndarray:
     return np.array(failure, dtype=f"<U{max([96, *map(len, failure)])}")
 
 
+def region_distance(finger_d: np.ndarray, has_functional: np.ndarray) -> np.ndarray:
+    """(n, F) m per finger to the functional region as measured (NaN where the grasp's object has no
+    functional region, ``has_functional`` (n,), or the proximity query found none in range)."""
+    return np.where(has_functional[:, None] & (finger_d <= 1e5), finger_d, np.nan)
+
+
 def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pen, finger_d, avoid_d) -> dict:
     """Per-grasp results (the module docstring's arrays, less ``grasp_index``) from what a batch measured:
     ``disp``, ``rot`` (n, D) per direction, ``pen`` (n,), ``finger_d`` (n, F) per hand finger (``fingers``),
@@ -762,10 +782,7 @@ def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pe
     ejected = thrown.any(axis=1)
     fingers = list(fingers)
     designated = [fingers.index(f) for f in designated_fingers if f in fingers]
-    if has_set[SET_FUNCTIONAL]:
-        finger_d = np.where(finger_d > 1e5, np.nan, finger_d)
-    else:
-        finger_d = np.full_like(finger_d, np.nan)
+    finger_d = region_distance(finger_d, np.full(n, bool(has_set[SET_FUNCTIONAL])))
     far = ~(finger_d[:, designated] <= cfg.functional_epsilon)  # (n, designated)
     functional = ~far.any(axis=1) if has_set[SET_FUNCTIONAL] else np.ones(n, bool)
     if has_set[SET_AVOID]:

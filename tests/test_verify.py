@@ -116,6 +116,12 @@ def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands
     assert np.all(r["displacement"][2] > 0.2) and not r["ejected"].any()
     np.testing.assert_array_equal(r["ejected"], ejections(r["displacement"], VerifyConfig()).any(axis=1))
     assert r["penetration"][2] == 0.0 and r["penetration"][0] < 0.01
+    # the held bar barely moves while the hand closes; the untouched one is not moved by the closing at all
+    assert r["closing_displacement"][0] < 0.005 and r["closing_displacement"][2] < 1e-6
+    # the grasp touches the region (the whole bar) before any step (within the 0.5 mm closing gap plus the
+    # region samples' spacing); moved away, 2 cm and more
+    fingers = [h.fingers.index(f) for f in ("thumb", "index")]
+    assert np.all(r["grasp_finger_distance"][0, fingers] < 0.003) and np.all(r["grasp_finger_distance"][2, fingers] > 0.02)
 
 
 def test_mujoco_warp_contacts_judge_the_same_grasps_alike(hands, exported, bar, device):
@@ -260,6 +266,16 @@ def test_functional_and_avoidance_regions_are_judged(hands, exported, bar, devic
     assert "avoid_contact" in out["finger_on_avoid"]["failure"][0]
     assert not out["functional_elsewhere"]["functional"][0] and "not_functional" in out["functional_elsewhere"]["failure"][0]
     assert np.all(out["clean"]["finger_distance"][0][[h.fingers.index("thumb"), h.fingers.index("index")]] <= 0.001)
+    # at the grasp as given, before any step: the analytic clearance of each finger to the far face's slab
+    c, hh = slab[int(np.argmax(clear))]
+    gd = out["functional_elsewhere"]["grasp_finger_distance"][0]
+    for f, finger in enumerate(h.fingers):
+        links = {i for i, l in enumerate(h.links) if l.name.startswith(finger)}
+        # the verifier measures the distal and middle links' primitives, sampled region points: a bound, not equality
+        assert gd[f] >= hand_box_clearance(h, rp[0], rq[0], q[0], links, c, hh) - 1e-3, finger
+    assert np.all(gd[[h.fingers.index("thumb"), h.fingers.index("index")]] > 0.005)
+    assert np.isnan(Verifier(h, exported[("inspire", "usd")], bar[1], bar_asset(None), 1, cfg, device)
+                    .run(rp[:1], rq[:1], q[:1])["grasp_finger_distance"]).all()  # no functional region: NaN
     # the hand pushed 1 cm into the bar: judged by default (3 mm), reported only with max_penetration=None
     deep = rp[:1] + np.array([[0.0, -0.01, 0.0]])
     strict = Verifier(h, exported[("inspire", "usd")], bar[1], cases["clean"], 1, cfg, device).run(deep, rq[:1], q[:1])
@@ -540,7 +556,7 @@ def box_asset(name, half, density, functional="all", avoid=None, fingers=("thumb
             return np.arange(len(m.faces))
         return np.nonzero(n @ np.asarray(spec, float) > 0.9)[0]
 
-    regions = {"functional_grip": faces(functional)}
+    regions = {} if functional is None else {"functional_grip": faces(functional)}
     if avoid is not None:
         regions["avoid_part"] = faces(avoid)
     w = 2 * half[0] / pieces
