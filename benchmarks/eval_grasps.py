@@ -125,8 +125,7 @@ def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None
            "opened_success_penetration_mm": np.round(pen[o][res["success"][o]] * 1000, 2).tolist()}
     # where the grasps were lost: the designated fingers on the functional region at the grasp as given
     # (before any step), then not after the closing; the object moved by the closing itself
-    des = [h.fingers.index(f) for f in a.designated_fingers if f in h.fingers]
-    at_grasp = np.all(res["grasp_finger_distance"][g][:, des] <= v.cfg.functional_epsilon, axis=1)
+    at_grasp = res["functional_at_grasp"][g]
     moved = res["closing_displacement"][g]
     row.update(functional_at_grasp=int(at_grasp.sum()), lost_in_closing=int((at_grasp & ~res["functional"][g]).sum()),
                moved_in_closing=int((moved > 0.01).sum()), closing_moved_mm=float(np.median(moved) * 1000))
@@ -194,14 +193,13 @@ def main():
                 args.object_index = index
                 rows.append(evaluate(hn, cat, args, folder, obj))
                 print(json.dumps({k: v for k, v in rows[-1].items() if k != "failure"}), flush=True)
-    cols = ["ok", "func_at_grasp", "lost_closing", "moved_closing", "stable", "ejected", "success", "opened_success",
+    cols = ["ok", "functional_at_grasp", "lost_in_closing", "moved_in_closing", "stable", "ejected", "success", "opened_success",
             "away_success", "success_pen2", "opened_success_pen2"]
     cols += ["reference_stable", "both_stable", "agree"] if args.reference_substeps else []
     print(f"\ncommit {git_commit()}, {args.grasps} grasps per category, {args.iterations} iterations, "
           f"oversample {args.oversample or 'default'}, contacts {args.contacts}")
-    print(f"{'hand':8s} {'object':22s} " + " ".join(f"{c:>14s}" for c in cols))
-    for r in rows:
-        r.update(func_at_grasp=r["functional_at_grasp"], lost_closing=r["lost_in_closing"], moved_closing=r["moved_in_closing"])
+    short = {"functional_at_grasp": "func_at_grasp", "lost_in_closing": "lost_closing", "moved_in_closing": "moved_closing"}
+    print(f"{'hand':8s} {'object':22s} " + " ".join(f"{short.get(c, c):>14s}" for c in cols))
     for r in rows:
         print(f"{r['hand']:8s} {r['object'][:22]:22s} " + " ".join(f"{r[c]:14.2f}" if isinstance(r[c], float) else f"{r[c]:14d}" for c in cols))
     for hn in args.hands.split(","):

@@ -55,9 +55,10 @@ Version 1 files have no ``ejected``: it is derived on loading from their ``displ
 recorded protocol (their ``failure`` stays as written, without "ejected").
 :meth:`MixedVerifier.run` also returns, not saved: ``start_opening`` (N, dof), the fraction each joint
 started opened; ``grasp_finger_distance`` (N, F) m, each finger to the functional region at the grasp
-as given, before any step (beside ``finger_distance``, it tells a grasp that missed the region from one
-that reached it and lost it while closing); ``closing_displacement`` (N,) m, how far the object moved
-while the hand closed (the pushes are measured from where it ended).
+as given, before any step, and ``functional_at_grasp`` (N,) bool, the functional check there (beside
+``functional``, they tell a grasp that missed the region from one that reached it and lost it while
+closing); ``closing_displacement`` (N,) m, how far the object moved while the hand closed (the pushes
+are measured from where it ended).
 
 Recordings (``.npz``): ``time`` (T,), ``link_pose`` (T, L, 7) and ``object_pose`` (T, 7), pos +
 wxyz in the object's initial frame (the grasp set's frame), ``hand`` and ``object`` (path
@@ -691,8 +692,13 @@ class MixedVerifier:
         out = self._judge(self.grasp_object[:n], disp[:n], rot[:n], pen[:n], finger_d[:n], avoid_d[:n])
         # not saved in results files: where a grasp was lost (benchmarks/eval_grasps.py reports them)
         out["start_opening"] = opening[:n]  # (n, dof): the fraction each joint started opened
-        has_fn = np.array([self.object_has_set[o][SET_FUNCTIONAL] for o in self.grasp_object[:n]], bool)
-        out["grasp_finger_distance"] = region_distance(grasp_finger_d[:n], has_fn)  # (n, F) m, at the grasp as given
+        # (n, F) m and (n,): the functional check at the grasp as given, each object's grasps by its own region
+        out["grasp_finger_distance"], out["functional_at_grasp"] = np.empty_like(grasp_finger_d[:n]), np.empty(n, bool)
+        for o in dict.fromkeys(self.grasp_object[:n].tolist()):
+            sel = np.nonzero(self.grasp_object[:n] == o)[0]
+            d, _, fn = region_check(cfg, h.fingers, self.objects[o][1].designated_fingers,
+                                    self.object_has_set[o][SET_FUNCTIONAL], grasp_finger_d[sel])
+            out["grasp_finger_distance"][sel], out["functional_at_grasp"][sel] = d, fn
         out["closing_displacement"] = closing_disp[:n]  # (n,) m: how far the object moved while the hand closed
         if rec_worlds:
             out["recordings"] = {w // rep: self._recording(np.array(frames[w]), rp[w], rq[w]) for w in rec_worlds}
@@ -762,10 +768,17 @@ def failure_array(failure) -> np.ndarray:
     return np.array(failure, dtype=f"<U{max([96, *map(len, failure)])}")
 
 
-def region_distance(finger_d: np.ndarray, has_functional: np.ndarray) -> np.ndarray:
-    """(n, F) m per finger to the functional region as measured (NaN where the grasp's object has no
-    functional region, ``has_functional`` (n,), or the proximity query found none in range)."""
-    return np.where(has_functional[:, None] & (finger_d <= 1e5), finger_d, np.nan)
+def region_check(cfg: VerifyConfig, fingers, designated_fingers, has_functional: bool, finger_d: np.ndarray):
+    """The functional check of one object's grasps from ``finger_d`` (n, F) m per hand finger (``fingers``)
+    to its functional region: returns those distances (NaN where the object has no functional region or
+    the proximity query found none in range), ``far`` (n, designated) whether each designated finger is
+    beyond ``functional_epsilon``, and ``functional`` (n,) (every grasp, without a functional region)."""
+    fingers = list(fingers)
+    designated = [fingers.index(f) for f in designated_fingers if f in fingers]
+    finger_d = np.where(bool(has_functional) & (finger_d <= 1e5), finger_d, np.nan)
+    far = ~(finger_d[:, designated] <= cfg.functional_epsilon)  # (n, designated)
+    functional = ~far.any(axis=1) if has_functional else np.ones(len(finger_d), bool)
+    return finger_d, far, functional
 
 
 def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pen, finger_d, avoid_d) -> dict:
@@ -780,11 +793,8 @@ def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pe
     stable = ~bad_dir.any(axis=1)
     thrown = ejections(disp, cfg)  # (n, D); implies bad_dir
     ejected = thrown.any(axis=1)
-    fingers = list(fingers)
-    designated = [fingers.index(f) for f in designated_fingers if f in fingers]
-    finger_d = region_distance(finger_d, np.full(n, bool(has_set[SET_FUNCTIONAL])))
-    far = ~(finger_d[:, designated] <= cfg.functional_epsilon)  # (n, designated)
-    functional = ~far.any(axis=1) if has_set[SET_FUNCTIONAL] else np.ones(n, bool)
+    finger_d, far, functional = region_check(cfg, fingers, designated_fingers, has_set[SET_FUNCTIONAL], finger_d)
+    designated = [f for f in designated_fingers if f in fingers]  # far's columns
     if has_set[SET_AVOID]:
         avoid = avoid_d <= cfg.avoid_margin
     else:
@@ -798,7 +808,7 @@ def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pe
         if ejected[i]:
             why.append("ejected:" + ",".join(d for c, d in enumerate(cfg.directions) if thrown[i, c]))
         if not functional[i]:
-            why.append("not_functional:" + ",".join(fingers[f] for j, f in enumerate(designated) if far[i, j]))
+            why.append("not_functional:" + ",".join(f for j, f in enumerate(designated) if far[i, j]))
         if avoid[i]:
             why.append("avoid_contact")
         if not pen_ok[i]:

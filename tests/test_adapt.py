@@ -189,6 +189,7 @@ def test_robust_prior_lets_an_unreachable_layout_give_way_to_the_designated_fing
         index[scale] = np.median(r["target_distance"][:, h.fingers.index("index")])
     assert index[None] > 0.05 and index[0.01] < 0.3 * index[None]
 
+
 def test_contacts_from_regions(drill, tmp_path):
     cs = from_regions(drill, k=3)
     assert set(cs.fingers) == {"index"}

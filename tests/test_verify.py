@@ -122,6 +122,7 @@ def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands
     # region samples' spacing); moved away, 2 cm and more
     fingers = [h.fingers.index(f) for f in ("thumb", "index")]
     assert np.all(r["grasp_finger_distance"][0, fingers] < 0.003) and np.all(r["grasp_finger_distance"][2, fingers] > 0.02)
+    assert not r["functional_at_grasp"][2]  # moved away, off the region before any step
 
 
 def test_mujoco_warp_contacts_judge_the_same_grasps_alike(hands, exported, bar, device):
@@ -274,8 +275,10 @@ def test_functional_and_avoidance_regions_are_judged(hands, exported, bar, devic
         # the verifier measures the distal and middle links' primitives, sampled region points: a bound, not equality
         assert gd[f] >= hand_box_clearance(h, rp[0], rq[0], q[0], links, c, hh) - 1e-3, finger
     assert np.all(gd[[h.fingers.index("thumb"), h.fingers.index("index")]] > 0.005)
-    assert np.isnan(Verifier(h, exported[("inspire", "usd")], bar[1], bar_asset(None), 1, cfg, device)
-                    .run(rp[:1], rq[:1], q[:1])["grasp_finger_distance"]).all()  # no functional region: NaN
+    assert not out["functional_elsewhere"]["functional_at_grasp"][0]
+    # no functional region: NaN distances, and the check passes (as ``functional`` does)
+    none = Verifier(h, exported[("inspire", "usd")], bar[1], bar_asset(None), 1, cfg, device).run(rp[:1], rq[:1], q[:1])
+    assert np.isnan(none["grasp_finger_distance"]).all() and none["functional_at_grasp"][0] and none["functional"][0]
     # the hand pushed 1 cm into the bar: judged by default (3 mm), reported only with max_penetration=None
     deep = rp[:1] + np.array([[0.0, -0.01, 0.0]])
     strict = Verifier(h, exported[("inspire", "usd")], bar[1], cases["clean"], 1, cfg, device).run(deep, rq[:1], q[:1])
