@@ -91,7 +91,8 @@ def run(args):
 
     device = init_warp(args.device)
     cats = args.categories.split(",") if args.categories else list(CATEGORIES)
-    cfg = TransferConfig(matcher=args.matcher, views=args.views, size=args.size, clusters=args.k)
+    cfg = TransferConfig(matcher=args.matcher, views=args.views, size=args.size, clusters=args.k,
+                         **({} if args.min_cluster_fraction is None else {"min_cluster_fraction": args.min_cluster_fraction}))
     matcher = load_matcher(cfg)
     rng = np.random.default_rng(args.seed)
     tmp = tempfile.mkdtemp(prefix="cordex-eval-transfer-")
@@ -156,6 +157,8 @@ def main():
     ap.add_argument("--views", type=int, default=64)
     ap.add_argument("--size", type=int, default=192)
     ap.add_argument("--k", type=int, default=3)
+    ap.add_argument("--min-cluster-fraction", type=float, default=None,
+                    help="transfer.min_cluster_fraction (default: the transfer's): smaller clusters are discarded as outliers")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default=None)
     ap.add_argument("--json", default=None)

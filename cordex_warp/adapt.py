@@ -39,7 +39,7 @@ from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_betw
 # aux 1500 / pen 6000 keep the palm out of a pinched 5 cm box (2 -> 12 of 16 Inspire grasps touch
 # without interpenetrating) but fewer grasps hold (Inspire 62 -> 50 of 216, Shadow 60 -> 36 of 192).
 DEFAULT_WEIGHTS = {"prior": 1.0e5, "stab": 1000.0, "aux": 3000.0, "joint": 10.0, "pen": 3000.0, "spen": 10.0, "fc": 0.0, "pre": 0.0,
-                   "touch": 0.0}
+                   "touch": 0.0, "sqz": 0.0}
 DEFAULT_ALPHA = 2.0e-4  # m^2: a 90 degree normal mismatch costs as much as a 1.4 cm offset
 
 
@@ -89,12 +89,17 @@ class AdaptConfig:
                                               "then whose most fingers, touch: a finger touches when its closest contact "
                                               "candidate is within this of the surface (none: not checked)")
     weights: dict = setting(factory=lambda: dict(DEFAULT_WEIGHTS), cli=False,
-                            help="energy term weights: prior, stab, aux, joint, pen, spen, fc, pre, touch (each per unit "
-                                 "of its term: m^2, m, m, rad, m, m, 1, m, m)")
+                            help="energy term weights: prior, stab, aux, joint, pen, spen, fc, pre, touch, sqz (each per "
+                                 "unit of its term: m^2, m, m, rad, m, m, 1, m, m, 1)")
     fc_palm: float = setting(1.0, min=0, cli=False, help="weight of the palm's centre among the contacts of the force-closure "
                              "term (each finger counts 1)")
     fc_length: float = setting(0.05, min=0, min_exclusive=True, cli=False,
                                help="metres: length scale of the torques in the force-closure term")
+    squeeze_contact: float = setting(0.005, min=0, min_exclusive=True, cli=False,
+                                     help="metres: in the squeeze term (sqz), a finger whose closest contact candidate, or a "
+                                          "palm point, is this close to the surface pushes or reacts")
+    squeeze_floor: float = setting(0.001, min=0, min_exclusive=True, cli=False,
+                                   help="metres: added to the sum of the fingers' pushes in the squeeze term's denominator")
     alpha: float = setting(DEFAULT_ALPHA, min=0, cli=False, help="m^2: weight of the normal mismatch in the contact prior")
     designated_weight: float = setting(1.0, min=0, min_exclusive=True, cli=False,
                                        help="the contact prior of each object's designated fingers counts this many times "
@@ -191,7 +196,8 @@ class Adapter:
         # (O, F) m^2: the robust scale of each finger's prior (0: quadratic; the designated fingers' always)
         self.cand_scale = np.where(designated, 0.0, 0.0 if self.cfg.prior_scale is None else self.cfg.prior_scale ** 2)
         self.model = EnergyModel.build(hand, self.hand_arrays, self.objects, pos, nrm, self.weights, self.cfg.alpha, self.cand_weight,
-                                       self.cfg.fc_palm, self.cfg.fc_length, self.cfg.pregrasp_fraction, cs, ci, self.cand_scale)
+                                       self.cfg.fc_palm, self.cfg.fc_length, self.cfg.pregrasp_fraction, cs, ci, self.cand_scale,
+                                       self.cfg.squeeze_contact, self.cfg.squeeze_floor)
         dev = self.device
         self.obj_cdf = wp.array(cdf.astype(np.float32), dtype=float, device=dev)
         self.obj_count = wp.array(count, dtype=wp.int32, device=dev)

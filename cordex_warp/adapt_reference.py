@@ -13,7 +13,7 @@ import math
 import numpy as np
 import torch
 
-from .kernels.losses import GEOM_CAPSULE, GEOM_CYLINDER, GEOM_KINDS, GEOM_SPHERE, TERMS, palm_point
+from .kernels.losses import GEOM_CAPSULE, GEOM_CYLINDER, GEOM_KINDS, GEOM_SPHERE, TERMS, palm_point, palm_points
 from .training.kinematics import quat_wxyz_to_matrix
 
 
@@ -141,7 +141,8 @@ class TorchEnergy:
 
     def __init__(self, hand, vertices, faces, samples, cand_pos, cand_normal, weights: dict, alpha: float,
                  device="cpu", dtype=torch.float64, cand_weight=None, palm_weight: float = 1.0, fc_length: float = 0.05,
-                 pre_fraction: float = 0.25, touch_start=None, touch_idx=None, cand_scale=None):
+                 pre_fraction: float = 0.25, touch_start=None, touch_idx=None, cand_scale=None, squeeze_contact: float = 0.005,
+                 squeeze_floor: float = 0.001):
         self.hand, self.device, self.dtype = hand, torch.device(device), dtype
         self.fk = TorchFK(hand, self.device, dtype)
         self.meshes = [TorchMesh(v, f, self.device, dtype) for v, f in zip(vertices, faces)]
@@ -173,6 +174,9 @@ class TorchEnergy:
         else:
             self.touch = [np.asarray(touch_idx)[touch_start[f]:touch_start[f + 1]] for f in range(F)]
         self.use_touch = float(weights.get("touch", 0.0)) > 0.0
+        self.palm = torch.as_tensor(palm_points(hand), dtype=torch.long, device=self.device)
+        self.squeeze_contact, self.squeeze_floor = float(squeeze_contact), float(squeeze_floor)
+        self.use_sqz = float(weights.get("sqz", 0.0)) > 0.0
 
     def _per_object(self, grasp_object, pts, fn):
         """Apply a mesh function to points (N, K, 3), grouping grasps by object."""
@@ -213,13 +217,15 @@ class TorchEnergy:
         else:
             spen = torch.zeros_like(stab)
         pre = torch.zeros_like(stab)
-        if self.use_pre:  # the pre-grasp: the closing joints opened pre_fraction of the way towards the open pose
+        if self.use_pre or self.use_sqz:  # the pre-grasp: the closing joints opened pre_fraction of the way towards the open pose
             lo = torch.as_tensor(self.hand.lower, dtype=self.dtype, device=self.device)
             hi = torch.as_tensor(self.hand.upper, dtype=self.dtype, device=self.device)
             # clamp as Warp's (the gradient passes at the limits; torch.maximum would halve it at a tie)
             q_pre = torch.clamp(q + self.pre_fraction * self.close_mask * (self.open_pose - q), lo, hi)
             PR, PP = self.fk.links_world(root_pos, root_quat, q_pre)
-            pre = self._pen(PR, PP, self.fk.points(PR, PP)[0], grasp_object)
+            x_pre = self.fk.points(PR, PP)[0]
+        if self.use_pre:
+            pre = self._pen(PR, PP, x_pre, grasp_object)
         # force closure: unit forces along the inward normals of the fingers' points and the palm's centre
         cx = torch.cat([h, x[:, self.palm_point][:, None]], 1)  # (N, F + 1, 3)
         cn = torch.cat([nh, -self.palm_weight * nrm[:, self.palm_point][:, None]], 1)  # weighted
@@ -240,7 +246,41 @@ class TorchEnergy:
                     best = self._per_object(grasp_object, pts, TorchMesh.distance).argmin(1)
                 d = self._per_object(grasp_object, pts[ar, best][:, None], TorchMesh.distance)[:, 0]
                 touch = touch + torch.where(free, d, torch.zeros_like(d))
-        return torch.stack([prior, stab, aux, joint, pen, spen, fc, pre, touch], dim=1)
+        sqz = self._squeeze(x, nrm, x_pre, grasp_object) if self.use_sqz else torch.zeros_like(stab)
+        return torch.stack([prior, stab, aux, joint, pen, spen, fc, pre, touch, sqz], dim=1)
+
+    def _squeeze(self, x, nrm, x_pre, grasp_object):
+        """(N,) the squeeze term: the touching fingers' pushes from the pre-grasp, the unopposed part of their sum
+        (after the palm's reaction along its touching points' mean inward normal) over the sum of their magnitudes."""
+        n = x.shape[0]
+        ar = torch.arange(n, device=self.device)
+        force = torch.zeros(n, 3, dtype=self.dtype, device=self.device)
+        push = torch.zeros(n, dtype=self.dtype, device=self.device)
+        for idx in self.touch:
+            if not len(idx):
+                continue
+            idx = torch.as_tensor(idx, dtype=torch.long, device=self.device)
+            with torch.no_grad():
+                dist = self._per_object(grasp_object, x[:, idx], TorchMesh.distance)
+                best = dist.argmin(1)
+                on = dist[ar, best] < self.squeeze_contact
+            c = idx[best]
+            nin = nrm[ar, c]  # the finger surface's outward normal: into the object
+            f = torch.relu(((x[ar, c] - x_pre[ar, c]) * nin).sum(-1)) * on
+            force = force + f[:, None] * nin
+            push = push + f
+        palm = torch.zeros(n, 3, dtype=self.dtype, device=self.device)
+        if len(self.palm):
+            with torch.no_grad():
+                on = self._per_object(grasp_object, x[:, self.palm], TorchMesh.distance) < self.squeeze_contact
+            palm = (nrm[:, self.palm] * on[..., None]).sum(1)
+        pl2 = (palm ** 2).sum(-1)
+        has_palm = pl2 > 1e-18
+        npalm = palm / torch.sqrt(torch.where(has_palm, pl2, torch.ones_like(pl2)))[:, None]
+        lam = torch.relu(-(force * npalm).sum(-1)) * has_palm
+        r = force + lam[:, None] * npalm
+        val = torch.sqrt((r ** 2).sum(-1) + 1e-12) / (push + self.squeeze_floor)
+        return torch.where(push > 0, val, torch.zeros_like(val))
 
     def _pen(self, LR, LP, x, grasp_object):
         """(N,) the penetration term of hands with link poses (LR, LP) and points x: object samples inside

@@ -82,6 +82,14 @@ class TransferConfig:
     eps: float = setting(0.008, min=0, min_exclusive=True, help="m: DBSCAN neighbourhood of the back-projected points")
     min_samples: int = setting(2, min=1, cli=False, help="DBSCAN core-point size")
     clusters: int = setting(3, min=1, max=32, option="--k", help="candidates kept per fingertip (the largest clusters)")
+    # The paper keeps the three largest clusters and discards the smaller ones as outliers. A two-point cluster
+    # beside one of ten is such an outlier too (on the spray bottle: 43-48 mm off the trigger, with a mean
+    # confidence as high as the trigger's), but discarding those (0.25) moved the downstream yield within the noise
+    # (eval_grasps, default objects: Inspire 30 -> 33, Shadow 13 -> 11 of 72; held-out: 19 -> 16, 12 -> 12) and
+    # left eval_transfer's hit rates unchanged (benchmarks/NOTES_transfer.md): off by default
+    min_cluster_fraction: float = setting(0.0, min=0, max=1, cli=False,
+                                          help="a cluster with fewer points than this fraction of the finger's largest is "
+                                               "discarded as an outlier (0: keep the largest clusters whatever their size)")
     max_frames: int = setting(0, min=0, cli=False, help="use at most this many demo frames per contact (0: all visible)")
     seed: int = setting(0, min=0, help="seed (none of the defaults draw random numbers; learned matchers may)")
 
@@ -419,16 +427,19 @@ def _project(p, k, cam):
 
 def cluster_points(P: np.ndarray, C: np.ndarray, cfg: TransferConfig) -> tuple[list[np.ndarray], bool]:
     """A finger's candidates from its back-projected points ``P`` (M, 3) with confidences ``C`` (M,):
-    the member indices of the ``clusters`` largest DBSCAN clusters (ties: the first found), at
-    ``eps`` and, if no cluster forms, at twice ``eps`` (a contact seen in few frames has few points);
-    if still none forms, the most confident single points (the second value is then True)."""
+    the member indices of the ``clusters`` largest DBSCAN clusters (ties: the first found) of at least
+    ``min_cluster_fraction`` of the largest one's points, at ``eps`` and, if no cluster forms, at twice ``eps``
+    (a contact seen in few frames has few points); if still none forms, the most confident single points
+    (the second value is then True)."""
     from sklearn.cluster import DBSCAN
 
     for eps in (cfg.eps, 2 * cfg.eps):
         labels = DBSCAN(eps=eps, min_samples=min(cfg.min_samples, len(P))).fit(P).labels_
         ids, counts = np.unique(labels[labels >= 0], return_counts=True)
         if len(ids):
-            return [np.nonzero(labels == i)[0] for i in ids[np.lexsort((ids, -counts))][:cfg.clusters]], False
+            order = np.lexsort((ids, -counts))[:cfg.clusters]
+            keep = order[counts[order] >= cfg.min_cluster_fraction * counts.max()]
+            return [np.nonzero(labels == i)[0] for i in ids[keep]], False
     return [np.array([i]) for i in np.argsort(-np.asarray(C), kind="stable")[:cfg.clusters]], True
 
 

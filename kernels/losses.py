@@ -34,7 +34,17 @@ All terms are per grasp, written into ``terms[n, t]`` (see ``TERMS``) and differ
   the finger's closest contact candidate (its middle and distal links' candidates; the closest one is
   chosen on the detached copy, then its distance is differentiable): every free finger (the thumb on a
   drill, say) pulled onto the object by the point that touches first, where ``stab`` pulls the finger's
-  resolved point, a random candidate. Skipped (zero) when its weight is zero.
+  resolved point, a random candidate. Skipped (zero) when its weight is zero;
+* ``sqz``    the squeeze balance: how much of the fingers' push as the hand closes nothing opposes. Each
+  finger whose closest contact candidate is within ``squeeze_contact`` of the surface (chosen on the
+  detached copy) pushes along that candidate's pad normal ``n_i`` (the finger surface's outward normal,
+  into the object) by the rate it approaches
+  as the closing joints move from the pre-grasp to the grasp, ``f_i = max(0, (x_i - x_i^pre) . n_i)``
+  (metres, the verifier's closing, which goes on past the grasp); the palm's touching points react
+  along their mean normal ``n_p`` with any magnitude >= 0: ``R = F + max(0, -F . n_p) n_p``,
+  ``F = sum_i f_i n_i``; the term is ``|R| / (sum_i f_i + floor)``: 0 when the thumb opposes the
+  fingers (or the palm takes their push), 1 when they all push one way. Skipped (zero) when its
+  weight is zero.
 
 The total is ``sum_t weight_t * terms[n, t]``. The plain reference is
 :mod:`cordex_warp.adapt_reference` (torch).
@@ -49,8 +59,8 @@ import warp as wp
 
 from .fk import FKData, HandArrays, forward_kinematics
 
-TERMS = ("prior", "stab", "aux", "joint", "pen", "spen", "fc", "pre", "touch")
-T_PRIOR, T_STAB, T_AUX, T_JOINT, T_PEN, T_SPEN, T_FC, T_PRE, T_TOUCH = range(9)
+TERMS = ("prior", "stab", "aux", "joint", "pen", "spen", "fc", "pre", "touch", "sqz")
+T_PRIOR, T_STAB, T_AUX, T_JOINT, T_PEN, T_SPEN, T_FC, T_PRE, T_TOUCH, T_SQZ = range(10)
 GEOM_CAPSULE, GEOM_BOX, GEOM_SPHERE, GEOM_CYLINDER = 0, 1, 2, 3
 GEOM_KINDS = {"capsule": GEOM_CAPSULE, "box": GEOM_BOX, "sphere": GEOM_SPHERE, "cylinder": GEOM_CYLINDER}
 MAX_QUERY = 1.0e3  # metres: closest-point queries always find the surface
@@ -451,6 +461,83 @@ def _touch_terms(
         wp.atomic_add(terms, n, T_TOUCH, surface_distance(mesh_ids[grasp_object[n]], point_pos[n, p]))
 
 
+@wp.kernel(enable_backward=False)
+def _squeeze_select(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),
+    cand_start: wp.array(dtype=wp.int32),  # per finger, its range in cand_idx
+    cand_idx: wp.array(dtype=wp.int32),  # hand point indices of the fingers' contact candidates
+    palm_idx: wp.array(dtype=wp.int32),  # hand point indices of the palm's auxiliary points
+    num_fingers: int,
+    contact: float,
+    # Data in:
+    grasp_object: wp.array(dtype=wp.int32),
+    point_pos_detached: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    squeeze_sel: wp.array2d(dtype=wp.int32),  # (grasp, finger + palm point) touching point index, -1: not touching
+):
+    n, i = wp.tid()
+    mesh = mesh_ids[grasp_object[n]]
+    sel = int(-1)
+    if i < num_fingers:
+        best_i, best = closest_candidate(mesh, point_pos_detached, n, cand_start[i], cand_start[i + 1], cand_idx)
+        if best < contact:
+            sel = best_i
+    else:
+        p = palm_idx[i - num_fingers]
+        if surface_distance(mesh, point_pos_detached[n, p]) < contact:
+            sel = p
+    squeeze_sel[n, i] = sel
+
+
+@wp.kernel
+def _squeeze_sums(
+    # Model:
+    num_fingers: int,
+    # Data in:
+    squeeze_sel: wp.array2d(dtype=wp.int32),
+    point_pos: wp.array2d(dtype=wp.vec3),
+    point_normal: wp.array2d(dtype=wp.vec3),
+    pre_point_pos: wp.array2d(dtype=wp.vec3),
+    # Data out:
+    sq_force: wp.array(dtype=wp.vec3),  # sum of the fingers' pushes f_i n_i
+    sq_push: wp.array(dtype=float),  # sum of f_i
+    sq_palm: wp.array(dtype=wp.vec3),  # sum of the touching palm points' normals (into the object)
+):
+    n, i = wp.tid()
+    p = squeeze_sel[n, i]
+    if p >= 0:
+        nin = point_normal[n, p]  # the finger surface's outward normal: into the object
+        if i < num_fingers:
+            f = wp.max(wp.dot(point_pos[n, p] - pre_point_pos[n, p], nin), 0.0)
+            wp.atomic_add(sq_force, n, f * nin)
+            wp.atomic_add(sq_push, n, f)
+        else:
+            wp.atomic_add(sq_palm, n, nin)
+
+
+@wp.kernel
+def _squeeze_terms(
+    # Model:
+    floor: float,
+    # Data in:
+    sq_force: wp.array(dtype=wp.vec3),
+    sq_push: wp.array(dtype=float),
+    sq_palm: wp.array(dtype=wp.vec3),
+    # Data out:
+    terms: wp.array2d(dtype=float),
+):
+    n = wp.tid()
+    s = sq_push[n]
+    if s > 0.0:
+        r = sq_force[n]
+        palm = sq_palm[n]
+        if wp.dot(palm, palm) > 1.0e-18:  # the palm takes any push into it
+            npalm = palm / wp.sqrt(wp.dot(palm, palm))
+            r = r + wp.max(-wp.dot(r, npalm), 0.0) * npalm
+        wp.atomic_add(terms, n, T_SQZ, wp.sqrt(wp.dot(r, r) + 1.0e-12) / (s + floor))
+
+
 @wp.kernel
 def _detach_transforms(src: wp.array2d(dtype=wp.transform), dst: wp.array2d(dtype=wp.transform)):
     i, j = wp.tid()
@@ -486,6 +573,12 @@ def geom_arrays(geoms, device) -> dict:
     return {"link": wp.array(np.array([g.link for g in geoms], np.int32), dtype=wp.int32, device=device),
             "kind": wp.array(np.array([GEOM_KINDS[g.kind] for g in geoms], np.int32), dtype=wp.int32, device=device),
             "pose": wp.array(pose, dtype=wp.transform, device=device), "size": wp.array(size, dtype=wp.vec3, device=device)}
+
+
+def palm_points(hand_model) -> np.ndarray:
+    """Global point indices of the palm's auxiliary points (those on link 0): the squeeze term's reaction."""
+    sl = hand_model.point_slices["aux"]
+    return np.arange(sl.start, sl.stop)[hand_model.points.link[sl] == 0].astype(np.int32)
 
 
 def palm_point(hand_model) -> int:
@@ -533,16 +626,28 @@ class EnergyModel:
     touch_start: wp.array = None  # (F + 1,) per finger, its range in touch_idx (the touch term's candidates)
     touch_idx: wp.array = None  # hand point indices of the fingers' contact candidates
     use_touch: bool = False  # the touch term has a non-zero weight
+    palm_idx: wp.array = None  # hand point indices of the palm's auxiliary points (the squeeze term's reaction)
+    squeeze_contact: float = 0.005  # m: a finger or palm point this close to the surface takes part in the squeeze term
+    squeeze_floor: float = 0.001  # m: added to the sum of the pushes in the squeeze term's denominator
+    use_sqz: bool = False  # the squeeze term has a non-zero weight
+
+    @property
+    def use_pregrasp(self) -> bool:
+        """The pre-grasp's kinematics are needed (by the pre or the squeeze term)."""
+        return self.use_pre or self.use_sqz
 
     @staticmethod
     def build(hand_model, hand: HandArrays, objects, cand_pos: np.ndarray, cand_normal: np.ndarray,
               weights: dict, alpha: float, cand_weight: np.ndarray | None = None, palm_weight: float = 1.0,
               fc_length: float = 0.05, pre_fraction: float = 0.25, touch_start: np.ndarray | None = None,
-              touch_idx: np.ndarray | None = None, cand_scale: np.ndarray | None = None) -> "EnergyModel":
+              touch_idx: np.ndarray | None = None, cand_scale: np.ndarray | None = None, squeeze_contact: float = 0.005,
+              squeeze_floor: float = 0.001) -> "EnergyModel":
         """``touch_start``, ``touch_idx``: the fingers' contact candidates for the touch term (finger f's are
         ``touch_idx[touch_start[f]:touch_start[f + 1]]``, global point indices); default: every contact
-        candidate of each finger. ``cand_scale`` (O, F), m^2: where positive, that finger's prior on that
-        object is robust (``s (1 + log(x / s))`` of its quadratic ``x`` where ``x > s``); default: quadratic everywhere."""
+        candidate of each finger; the squeeze term's fingers touch by them too. ``cand_scale`` (O, F), m^2: where
+        positive, that finger's prior on that object is robust (``s (1 + log(x / s))`` of its quadratic ``x`` where
+        ``x > s``); default: quadratic everywhere. ``squeeze_contact``, ``squeeze_floor`` (m): the squeeze term's
+        touching distance and the floor of its denominator."""
         dev = hand.device
         if touch_start is None or touch_idx is None:
             sl = hand_model.point_slices["contact"]
@@ -575,6 +680,9 @@ class EnergyModel:
             touch_start=wp.array(np.asarray(touch_start, np.int32), dtype=wp.int32, device=dev),
             touch_idx=wp.array(np.asarray(touch_idx, np.int32), dtype=wp.int32, device=dev),
             use_touch=float(weights.get("touch", 0.0)) > 0.0,
+            palm_idx=wp.array(palm_points(hand_model), dtype=wp.int32, device=dev),
+            squeeze_contact=float(squeeze_contact), squeeze_floor=float(squeeze_floor),
+            use_sqz=float(weights.get("sqz", 0.0)) > 0.0,
         )
 
 
@@ -601,13 +709,17 @@ class EnergyData:
     pre_sphere_sign: wp.array | None = None
     pre_sample_hits: wp.array | None = None
     touch_sel: wp.array | None = None  # (N, F) the touch term's candidate per finger (point index, -1: none)
+    squeeze_sel: wp.array | None = None  # (N, F + palm points) the squeeze term's touching points (-1: not touching)
+    sq_force: wp.array | None = None  # (N,) the squeeze term's sums: the fingers' pushes, their magnitudes, the palm's normals
+    sq_push: wp.array | None = None
+    sq_palm: wp.array | None = None
 
     @staticmethod
     def zeros(m: EnergyModel, n: int, requires_grad: bool = True) -> "EnergyData":
         dev = m.hand.device
         fk = FKData.zeros(m.hand, n, requires_grad=requires_grad)
         pre = {}
-        if m.use_pre:
+        if m.use_pregrasp:
             p = FKData.zeros(m.hand, n, requires_grad=requires_grad)
             p.root_pos, p.root_quat = fk.root_pos, fk.root_quat  # the same pose: gradients add up there
             pre = dict(pre=p, pre_link_detached=wp.zeros((n, m.hand.num_links), dtype=wp.transform, device=dev),
@@ -629,6 +741,10 @@ class EnergyData:
             fc_f=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
             fc_t=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
             touch_sel=wp.full((n, m.num_fingers), -1, dtype=wp.int32, device=dev),
+            squeeze_sel=wp.full((n, m.num_fingers + m.palm_idx.shape[0]), -1, dtype=wp.int32, device=dev),
+            sq_force=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
+            sq_push=wp.zeros(n, dtype=float, device=dev, requires_grad=requires_grad),
+            sq_palm=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
             **pre,
         )
 
@@ -697,11 +813,12 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
     if m.pairs.shape[0]:
         wp.launch(_self_penetration_terms, dim=(n, m.pairs.shape[0]),
                   inputs=[m.pairs, m.hand.point_radius, d.fk.point_pos, d.point_pos_detached], outputs=[d.terms], device=dev)
-    if m.use_pre:  # the pre-grasp's penetration
+    if m.use_pregrasp:
         p = d.pre
         wp.launch(_pregrasp_q, dim=(n, m.hand.dof), inputs=[m.open_pose, m.close_mask, m.pre_fraction, m.lower, m.upper, d.fk.q],
                   outputs=[p.q], device=dev)
         forward_kinematics(m.hand, p)
+    if m.use_pre:  # the pre-grasp's penetration
         wp.launch(_detach_transforms, dim=p.link_pose.shape, inputs=[p.link_pose], outputs=[d.pre_link_detached], device=dev,
                   record_tape=False)
         wp.launch(_detach_vec3, dim=p.point_pos.shape, inputs=[p.point_pos], outputs=[d.pre_point_detached], device=dev,
@@ -712,6 +829,16 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
                   d.point_pos_detached], outputs=[d.touch_sel], device=dev, record_tape=False)  # no adjoint: detached
         wp.launch(_touch_terms, dim=(n, m.num_fingers), inputs=[o.mesh_ids, d.grasp_object, d.touch_sel, d.fk.point_pos],
                   outputs=[d.terms], device=dev)
+    if m.use_sqz:  # the squeeze balance: the touching fingers' pushes from the pre-grasp, the palm's reaction
+        ns = d.squeeze_sel.shape[1]
+        wp.launch(_squeeze_select, dim=(n, ns), inputs=[o.mesh_ids, m.touch_start, m.touch_idx, m.palm_idx, m.num_fingers,
+                  m.squeeze_contact, d.grasp_object, d.point_pos_detached], outputs=[d.squeeze_sel], device=dev,
+                  record_tape=False)  # no adjoint: detached
+        for a in (d.sq_force, d.sq_push, d.sq_palm):
+            a.zero_()
+        wp.launch(_squeeze_sums, dim=(n, ns), inputs=[m.num_fingers, d.squeeze_sel, d.fk.point_pos, d.fk.point_normal,
+                  d.pre.point_pos], outputs=[d.sq_force, d.sq_push, d.sq_palm], device=dev)
+        wp.launch(_squeeze_terms, dim=n, inputs=[m.squeeze_floor, d.sq_force, d.sq_push, d.sq_palm], outputs=[d.terms], device=dev)
     nc = m.num_fingers + 1  # the fingers and the palm
     fc = (m.num_fingers, m.palm_point, m.palm_weight)
     for a in (d.fc_x, d.fc_f, d.fc_t):

@@ -57,7 +57,7 @@ def _torch(ad):
     return TorchEnergy(ad.hand, o.vertices, o.faces, o.samples.numpy(), ad.cand_host[0], ad.cand_host[1], ad.weights, ad.cfg.alpha,
                        cand_weight=ad.cand_weight, palm_weight=ad.cfg.fc_palm, fc_length=ad.cfg.fc_length,
                        pre_fraction=ad.cfg.pregrasp_fraction, touch_start=ad._cand_start_host, touch_idx=ad._cand_idx_host,
-                       cand_scale=ad.cand_scale)
+                       cand_scale=ad.cand_scale, squeeze_contact=ad.cfg.squeeze_contact, squeeze_floor=ad.cfg.squeeze_floor)
 
 
 @pytest.mark.parametrize("name,designated_weight,prior_scale", [("inspire", 1.0, None), ("shadow", 1.0, None), ("inspire", 4.0, None),
@@ -68,7 +68,7 @@ def test_energy_and_gradients_match_torch_reference(hands, drill, name, designat
     drill_contacts = from_regions(drill, fingers=hands[name].fingers if prior_scale else None)
     ad = Adapter(hands[name], [drill, spray], [drill_contacts, from_regions(spray)], device,
                  AdaptConfig(num_samples=256, seed=3, designated_weight=designated_weight, prior_scale=prior_scale,
-                             weights={"fc": 300.0, "pre": 3000.0, "touch": 1000.0}, fc_palm=1.5))
+                             weights={"fc": 300.0, "pre": 3000.0, "touch": 1000.0, "sqz": 30.0}, fc_palm=1.5, squeeze_contact=0.02))
     assert ad.cand_weight.max() == designated_weight and ad.cand_weight.min() == 1.0
     # the designated fingers' prior stays quadratic
     assert (ad.cand_scale[ad.cand_weight == designated_weight] == 0).all() and ((ad.cand_scale > 0).any() == bool(prior_scale))
@@ -86,6 +86,8 @@ def test_energy_and_gradients_match_torch_reference(hands, drill, name, designat
     assert (terms[:, TERMS.index("fc")] > 0).all() and (terms[:, TERMS.index("pre")] > 0).any()
     touch = terms[:, TERMS.index("touch")] > 0  # the free fingers (on the drill, none when every finger has a target)
     assert touch.all() if prior_scale is None else touch[obj == 1].all()
+    sqz = terms[:, TERMS.index("sqz")]  # the squeeze balance: in [0, 1] wherever a finger within 2 cm pushes
+    assert (sqz > 0).all() and (sqz <= 1).all()
     scale = np.abs(tt).max(0) + 1e-9
     assert np.all(np.abs(terms - tt) <= 1e-4 * scale + 1e-7)
     np.testing.assert_allclose(total, ref.total(torch.tensor(tt)).numpy(), rtol=1e-4)
