@@ -57,8 +57,8 @@ def contacts_for(a, args, folder: str):
     from cordex_warp.demo import IngestedDemo
 
     extra = json.loads(getattr(args, "transfer", None) or "{}")
-    cfg = {"transfer1": TransferConfig(clusters=1, **extra), "3d": TransferConfig(method=TransferMethod.ALIGN_3D, **extra)}.get(
-        args.contacts, TransferConfig(**extra))
+    base = {"transfer1": {"clusters": 1}, "3d": {"method": TransferMethod.ALIGN_3D}}.get(args.contacts, {})
+    cfg = TransferConfig(**{**base, **extra})
     return transfer_to_object(Demo.load(demo), IngestedDemo.load(demo), a, cfg, args.device).contacts
 
 
@@ -163,7 +163,7 @@ def main():
     ap.add_argument("--weights", default=None, help='JSON energy weights over the defaults, e.g. \'{"fc": 30}\'')
     ap.add_argument("--adapt", default=None, help='JSON AdaptConfig settings over the defaults, e.g. \'{"select_touch": 0.002}\'')
     ap.add_argument("--verify", default=None, help='JSON VerifyConfig settings over the defaults, e.g. \'{"open_clearance": 0.0005}\'')
-    ap.add_argument("--transfer", default=None, help='JSON TransferConfig settings over the defaults (with --contacts transfer), '
+    ap.add_argument("--transfer", default=None, help='JSON TransferConfig settings over the defaults (with --contacts transfer, transfer1 or 3d), '
                                                      'e.g. \'{"min_cluster_fraction": 0.0}\'')
     ap.add_argument("--object-seed", type=int, default=0, help="generated objects: this seed's stream (0: the default objects)")
     ap.add_argument("--object-index", default="0", help="comma-separated object indices of each category's stream")

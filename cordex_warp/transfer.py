@@ -11,7 +11,8 @@ For every new object (the paper's "Correspondence-Based Grasp Transfer"):
 4. each contact is carried into the render through the matches around it (a local affine fit
    of those within ``radius_px``) and back-projected with the render's depth and camera;
 5. the back-projected points of each finger are clustered in 3D (DBSCAN); the ``clusters``
-   largest clusters are its candidates, each weighted by the mean match confidence of its
+   largest clusters (those of at least ``min_cluster_fraction`` of the largest one's points) are its
+   candidates, each weighted by the mean match confidence of its
    members, snapped to the surface with the surface normal. A finger whose points agree nowhere
    (every point noise, even at twice ``eps``: a contact seen in few frames) keeps its most
    confident single points as candidates and is listed under ``meta.unclustered``: weak evidence
@@ -505,7 +506,8 @@ def transfer_to_object(demo, ingested, asset, cfg: TransferConfig | None = None,
         raise CordexError(f"object '{asset.name}'", "no fingertip of the demo found a correspondence on it")
     cs = ContactSet(asset.name, {f: {k: c[k] for k in ("position", "normal", "confidence")} for f, c in fingers.items()},
                     object_path, "transfer",
-                    {"matcher": matcher.name, "demo": os.path.abspath(demo.folder), "k": cfg.clusters, "missing": missing,
+                    {"matcher": matcher.name, "demo": os.path.abspath(demo.folder), "k": cfg.clusters,
+                     "min_cluster_fraction": cfg.min_cluster_fraction, "missing": missing,
                      "unclustered": unclustered, "members": {f: c["members"] for f, c in fingers.items()}})
     return TransferResult(cs.validate(f"object '{asset.name}'", asset), {f: np.array(p).reshape(-1, 3) for f, p in pts.items()},
                           {f: np.array(c) for f, c in conf.items()}, missing,

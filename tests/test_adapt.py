@@ -96,6 +96,42 @@ def test_energy_and_gradients_match_torch_reference(hands, drill, name, designat
         assert np.linalg.norm(g - r) <= 1e-4 * np.linalg.norm(r) + 1e-6
 
 
+def test_squeeze_term_alone_matches_torch_reference_with_the_palm_reacting(hands, drill, device):
+    # sqz without pre: the pre-grasp's kinematics are computed for it alone; some grasps have the palm touching
+    ad = Adapter(hands["inspire"], [drill], [from_regions(drill)], device,
+                 AdaptConfig(num_samples=128, seed=4, weights={**{t: 0.0 for t in TERMS}, "sqz": 30.0}, squeeze_contact=0.03))
+    assert ad.model.use_sqz and not ad.model.use_pre and ad.model.use_pregrasp
+    obj, rp, rq, q, hs, osel = _state(ad, 6, shrink=0.8)
+    q = np.clip(q, ad.hand.lower + 1e-4, ad.hand.upper - 1e-4)
+    d = energy_data(ad.model, obj, rp, rq, q, hs, osel)
+    energy_and_gradient(ad.model, d, wp.Tape(), wp.ones(len(obj), dtype=float, device=ad.device))
+    F = len(ad.hand.fingers)
+    assert (d.squeeze_sel.numpy()[:, F:] >= 0).any(), "no palm point touches: the palm's reaction is untested"
+    ref = _torch(ad)
+    # a finger whose two closest candidates are equally close (to float32 round-off) pushes by either: left out
+    x = torch.tensor(d.fk.point_pos.numpy(), dtype=torch.float64)
+    tied = np.zeros(len(obj), bool)
+    for idx in ref.touch:
+        dist = np.sort(ref.meshes[0].distance(x[:, idx].reshape(-1, 3)).numpy().reshape(len(obj), -1), axis=1)
+        tied |= dist[:, 1] - dist[:, 0] < 1e-6
+    keep = np.nonzero(~tied)[0]
+    assert len(keep) >= 3
+    T = lambda x: torch.tensor(np.asarray(x, np.float32), dtype=torch.float64)  # noqa: E731
+    qt, pt = T(q).requires_grad_(), T(rp).requires_grad_()
+    tt = ref.terms(pt, T(rq), qt, torch.tensor(obj), torch.tensor(hs, dtype=torch.long), torch.tensor(osel, dtype=torch.long))
+    tt[keep, TERMS.index("sqz")].sum().backward()
+    sqz = d.terms.numpy()[:, TERMS.index("sqz")]
+    assert (sqz > 0).all()
+    np.testing.assert_allclose(sqz[keep], tt[keep, TERMS.index("sqz")].detach().numpy(), rtol=1e-4, atol=1e-7)
+    # every other weight is 0: the total's gradient is the squeeze term's
+    np.testing.assert_allclose(d.total.numpy(), 30.0 * sqz, rtol=1e-6)
+    g, r = d.fk.q.grad.numpy()[keep] / 30.0, qt.grad.numpy()[keep]
+    assert np.linalg.norm(r) > 0 and np.linalg.norm(g - r) <= 1e-4 * np.linalg.norm(r) + 1e-7
+    # moving the whole hand changes no push (the touching set is held): no gradient in the root position but round-off
+    assert np.abs(pt.grad.numpy()).max() < 1e-9
+    assert np.abs(d.fk.root_pos.grad.numpy()[keep] / 30.0).max() <= 1e-4 * np.linalg.norm(r)
+
+
 def test_torch_reference_gradient_matches_finite_differences(hands, drill, device):
     ad = Adapter(hands["inspire"], [drill], [from_regions(drill)], device, AdaptConfig(num_samples=128, seed=5))
     obj, rp, rq, q, hs, osel = _state(ad, 2)
