@@ -241,17 +241,24 @@ class TorchEnergy:
                 free = ~has[:, f]
                 if not free.any() or not len(idx):
                     continue
-                pts = x[:, torch.as_tensor(idx, dtype=torch.long, device=self.device)]  # (N, C, 3)
-                with torch.no_grad():
-                    best = self._per_object(grasp_object, pts, TorchMesh.distance).argmin(1)
-                d = self._per_object(grasp_object, pts[ar, best][:, None], TorchMesh.distance)[:, 0]
+                c, _ = self._closest_candidate(x, grasp_object, idx)
+                d = self._per_object(grasp_object, x[ar, c][:, None], TorchMesh.distance)[:, 0]
                 touch = touch + torch.where(free, d, torch.zeros_like(d))
         sqz = self._squeeze(x, nrm, x_pre, grasp_object) if self.use_sqz else torch.zeros_like(stab)
         return torch.stack([prior, stab, aux, joint, pen, spen, fc, pre, touch, sqz], dim=1)
 
+    def _closest_candidate(self, x, grasp_object, idx):
+        """Per grasp, the point index among ``idx`` (a finger's candidates) closest to the surface (the first of
+        equals) and its distance, both without gradient (Warp's ``closest_candidate``)."""
+        idx = torch.as_tensor(idx, dtype=torch.long, device=self.device)
+        with torch.no_grad():
+            dist = self._per_object(grasp_object, x[:, idx], TorchMesh.distance)
+            best = dist.argmin(1)
+        return idx[best], dist[torch.arange(x.shape[0], device=self.device), best]
+
     def _squeeze(self, x, nrm, x_pre, grasp_object):
         """(N,) the squeeze term: the touching fingers' pushes from the pre-grasp, the unopposed part of their sum
-        (after the palm's reaction along its touching points' mean inward normal) over the sum of their magnitudes."""
+        (after the palm's reaction along its touching points' mean normal, into the object) over the sum of their magnitudes."""
         n = x.shape[0]
         ar = torch.arange(n, device=self.device)
         force = torch.zeros(n, 3, dtype=self.dtype, device=self.device)
@@ -259,12 +266,8 @@ class TorchEnergy:
         for idx in self.touch:
             if not len(idx):
                 continue
-            idx = torch.as_tensor(idx, dtype=torch.long, device=self.device)
-            with torch.no_grad():
-                dist = self._per_object(grasp_object, x[:, idx], TorchMesh.distance)
-                best = dist.argmin(1)
-                on = dist[ar, best] < self.squeeze_contact
-            c = idx[best]
+            c, dist = self._closest_candidate(x, grasp_object, idx)
+            on = dist < self.squeeze_contact
             nin = nrm[ar, c]  # the finger surface's outward normal: into the object
             f = torch.relu(((x[ar, c] - x_pre[ar, c]) * nin).sum(-1)) * on
             force = force + f[:, None] * nin

@@ -693,39 +693,38 @@ class MixedVerifier:
         # not saved in results files: where a grasp was lost (benchmarks/eval_grasps.py reports them)
         out["start_opening"] = opening[:n]  # (n, dof): the fraction each joint started opened
         # (n, F) m and (n,): the functional check at the grasp as given, each object's grasps by its own region
-        out["grasp_finger_distance"], out["functional_at_grasp"] = np.empty_like(grasp_finger_d[:n]), np.empty(n, bool)
-        for o in dict.fromkeys(self.grasp_object[:n].tolist()):
-            sel = np.nonzero(self.grasp_object[:n] == o)[0]
-            d, _, fn = region_check(cfg, h.fingers, self.objects[o][1].designated_fingers,
-                                    self.object_has_set[o][SET_FUNCTIONAL], grasp_finger_d[sel])
-            out["grasp_finger_distance"][sel], out["functional_at_grasp"][sel] = d, fn
+        def at_grasp(o, sel):
+            d, _, fn = region_check(cfg, h.fingers, self.objects[o][1].designated_fingers, self.object_has_set[o][SET_FUNCTIONAL],
+                                    grasp_finger_d[sel])
+            return {"grasp_finger_distance": d, "functional_at_grasp": fn}
+        out.update(self._by_object(self.grasp_object[:n], at_grasp))
         out["closing_displacement"] = closing_disp[:n]  # (n,) m: how far the object moved while the hand closed
         if rec_worlds:
             out["recordings"] = {w // rep: self._recording(np.array(frames[w]), rp[w], rq[w]) for w in rec_worlds}
         return out
 
-    def _judge(self, grasp_object, disp, rot, pen, finger_d, avoid_d) -> dict:
-        """:func:`judge` of each object's grasps (its designated fingers and regions), put back in batch order."""
-        n = len(disp)
-        parts = {}
+    @staticmethod
+    def _by_object(grasp_object, fn) -> dict:
+        """``fn(o, sel)`` (a dict of per-grasp arrays for object ``o``'s grasps ``sel``) over every object of the
+        batch, put back in batch order (strings as a Python list, each object's arrays of their own width)."""
+        parts = []
         for o in dict.fromkeys(grasp_object.tolist()):
             sel = np.nonzero(grasp_object == o)[0]
-            a = self.objects[o][1]
-            parts[o] = (sel, judge(self.cfg, self.hand.fingers, a.designated_fingers, self.object_has_set[o], disp[sel], rot[sel],
-                                   pen[sel], finger_d[sel], avoid_d[sel]))
+            parts.append((sel, fn(o, sel)))
         out = {}
-        for k, first in next(iter(parts.values()))[1].items():
-            if k == "failure":
-                continue
-            arr = np.empty((n, *first.shape[1:]), first.dtype)
-            for sel, r in parts.values():
+        for k, first in parts[0][1].items():
+            arr = np.empty((len(grasp_object), *first.shape[1:]), object if first.dtype.kind == "U" else first.dtype)
+            for sel, r in parts:
                 arr[sel] = r[k]
-            out[k] = arr
-        failure = [""] * n
-        for sel, r in parts.values():
-            for i, f in zip(sel.tolist(), r["failure"].tolist()):
-                failure[i] = f
-        out["failure"] = failure_array(failure)
+            out[k] = arr.tolist() if first.dtype.kind == "U" else arr
+        return out
+
+    def _judge(self, grasp_object, disp, rot, pen, finger_d, avoid_d) -> dict:
+        """:func:`judge` of each object's grasps (its designated fingers and regions), put back in batch order."""
+        out = self._by_object(grasp_object, lambda o, sel: judge(
+            self.cfg, self.hand.fingers, self.objects[o][1].designated_fingers, self.object_has_set[o], disp[sel], rot[sel], pen[sel],
+            finger_d[sel], avoid_d[sel]))
+        out["failure"] = failure_array(out["failure"])
         return out
 
     def _recording(self, frames: np.ndarray, rp, rq) -> dict:
