@@ -3,6 +3,7 @@
     python benchmarks/eval_grasps.py --grasps 24                       # both hands, all categories (CPU: ~15 min)
     python benchmarks/eval_grasps.py --hands inspire --categories drill,hammer --reference-substeps 8
     python benchmarks/eval_grasps.py --objects ycb_drill.usda --compare-default   # an imported object (a real scan)
+    python benchmarks/eval_grasps.py --verify '{"second_opinion": true}'   # a success only where MuJoCo C holds it too
 
 A real scan, as a user brings it (the YCB power drill, regions from its README):
 
@@ -121,6 +122,8 @@ def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None
            "avoid": int(res["avoid_contact"][g].sum()), "success": int(res["success"][g].sum()),
            "opened_success": int(res["success"][o].sum()), "away_success": int(res["success"][w].sum()),
            "ejected": int(res["ejected"][g].sum()), "unstable_first_push": int(sum(f.startswith("unstable:+x") for f in fail)),
+           # with verify.second_opinion: grasps the batch held that MuJoCo C did not (they count as failures)
+           "second_opinion_rejected": int((res["second_opinion"][g] == 0).sum()),
            "failure": fail,
            # initial penetration (mm) of the grasps judged successful, adapted and opened, for choosing a limit
            "success_penetration_mm": np.round(pen[g][res["success"][g]] * 1000, 2).tolist(),
@@ -200,9 +203,11 @@ def main():
     cols = ["ok", "functional_at_grasp", "lost_in_closing", "moved_in_closing", "stable", "ejected", "success", "opened_success",
             "away_success", "success_pen2", "opened_success_pen2"]
     cols += ["reference_stable", "both_stable", "agree"] if args.reference_substeps else []
+    cols += ["second_opinion_rejected"] if json.loads(args.verify or "{}").get("second_opinion") else []
     print(f"\ncommit {git_commit()}, {args.grasps} grasps per category, {args.iterations} iterations, "
           f"oversample {args.oversample or 'default'}, contacts {args.contacts}")
-    short = {"functional_at_grasp": "func_at_grasp", "lost_in_closing": "lost_closing", "moved_in_closing": "moved_closing"}
+    short = {"functional_at_grasp": "func_at_grasp", "lost_in_closing": "lost_closing", "moved_in_closing": "moved_closing",
+             "second_opinion_rejected": "not_in_mujoco_c"}
     print(f"{'hand':8s} {'object':22s} " + " ".join(f"{short.get(c, c):>14s}" for c in cols))
     for r in rows:
         print(f"{r['hand']:8s} {r['object'][:22]:22s} " + " ".join(f"{r[c]:14.2f}" if isinstance(r[c], float) else f"{r[c]:14d}" for c in cols))

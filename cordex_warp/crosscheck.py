@@ -159,7 +159,7 @@ def reference_config(protocol, substeps: int = 0) -> list:
     from .verify import VerifyMode
 
     ref = dataclasses.replace(protocol, backend="mujoco_cpu", substeps=int(substeps or protocol.substeps),
-                              mode=VerifyMode.SEQUENCE, batch=None)
+                              mode=VerifyMode.SEQUENCE, batch=None, second_opinion=False)
     if protocol.mode == VerifyMode.PARALLEL:
         return [dataclasses.replace(ref, directions=(d,)) for d in protocol.directions]
     return [ref]

@@ -23,7 +23,10 @@ Protocol (defaults: D(R,O)'s Isaac Gym check, see ``../shared/REFERENCE.md``): j
 (ke 1000, kd 200), friction 3; start 25 % opened towards the hand's open pose, close for 100 steps
 towards a target 15 % past the grasp (away from the open pose), both along the closing joints only
 (those with a non-zero closing direction: abduction and thumb rotation stay at the grasp's values; with
-``open_clearance``, off by default, each finger opens only as far as it stays out of the object); then a force of 0.5 x object mass
+``open_clearance``, off by default, each finger opens only as far as it stays out of the object;
+``closing=toward_object``, off by default, is D(R,O)'s own controller instead: every joint, each closing the
+way that brings what it moves towards the object's centre, from 25 % of the way to its opening limit to a
+target 15 % of the way to its closing limit, :func:`closing_ends`); then a force of 0.5 x object mass
 (N) on the object's centre of mass along +x, +y, +z, -x, -y, -z of the object's frame, 100 steps
 each; dt 1/100 with 2 substeps; MuJoCo's impratio 20 (its default, 1, lets held objects slip
 out of grasps that D(R,O)'s PhysX check would keep). Stable if the object's displacement from its pose after closing
@@ -37,7 +40,9 @@ ends a push farther from its closed pose than the pushes alone could carry a fre
 (:func:`push_reach`) times ``EJECTION_SAFETY`` (2), and at least ``max_displacement``
 (:func:`ejection_bound`; 0.5 m after the first push at the defaults): something other than the push
 threw it, a contact blow-up, not a slip (a non-finite displacement, a diverged simulation, counts
-too). Ejected grasps are failures (they are unstable; ``failure`` adds "ejected:" and the
+too). With ``second_opinion`` (off by default) every grasp a batch accepts is re-simulated in MuJoCo C
+(its own contacts, ``second_opinion_substeps`` per step, as ``cordex crosscheck``) and succeeds only if it
+holds there too: the grasps both simulators accept. Ejected grasps are failures (they are unstable; ``failure`` adds "ejected:" and the
 directions), and summaries count and flag them separately, naming the bound. Initial penetration,
 at the grasp pose as given, both ways: the deepest object surface sample inside a hand primitive
 and the deepest point of a hand primitive inside the object (its core points against the object
@@ -52,7 +57,10 @@ order), ``penetration`` (N,) m, ``finger_distance`` (N, F) m of each hand finger
 functional region after closing (NaN without one), ``avoid_distance`` (N,) m (closest approach
 of the hand to an avoidance region, NaN without one), ``failure`` (N,) str ("" on success).
 Version 1 files have no ``ejected``: it is derived on loading from their ``displacement`` and
-recorded protocol (their ``failure`` stays as written, without "ejected").
+recorded protocol (their ``failure`` stays as written, without "ejected"). Version 3 adds
+``second_opinion`` (N,) int8: -1 not asked (off, or the batch rejected the grasp), 0 rejected by MuJoCo C
+(``failure`` "second_opinion:unstable:..." or "second_opinion:ejected:..."), 1 accepted by both; older files
+read as -1.
 :meth:`MixedVerifier.run` also returns, not saved: ``start_opening`` (N, dof), the fraction each joint
 started opened; ``grasp_finger_distance`` (N, F) m, each finger to the functional region at the grasp
 as given, before any step, and ``functional_at_grasp`` (N,) bool, the functional check there (beside
@@ -83,11 +91,15 @@ from .geometry import object_mesh, surface_samples
 from .npz_io import atomic_savez, load_npz_with_meta
 
 # 2: per-grasp ``ejected`` (version 1 files get it derived from their displacements on loading)
-FORMAT, VERSION = "cordex-verify", 2
+# 3: per-grasp ``second_opinion`` (older files: -1, none asked)
+FORMAT, VERSION = "cordex-verify", 3
 DIRECTIONS = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
 SET_FUNCTIONAL, SET_AVOID, SET_SURFACE = 0, 1, 2
 RESULT_ARRAYS = ("grasp_index", "success", "stable", "functional", "avoid_contact", "displacement", "rotation",
-                 "penetration", "finger_distance", "avoid_distance", "failure", "ejected")
+                 "penetration", "finger_distance", "avoid_distance", "failure", "ejected", "second_opinion")
+# what a grasp's second opinion (verify.second_opinion) said: not asked (the batch rejected it, or it was off),
+# rejected (not held in MuJoCo C), accepted
+OPINION_NONE, OPINION_REJECTED, OPINION_ACCEPTED = -1, 0, 1
 # an object this many times farther than the pushes alone could carry it was thrown by something else
 EJECTION_SAFETY = 2.0
 
@@ -105,6 +117,16 @@ class Backend(Choice):
 
 class Direction(Choice):
     PX, PY, PZ, NX, NY, NZ = "+x", "+y", "+z", "-x", "-y", "-z"
+
+
+class Closing(Choice):
+    # the closing joints only (non-zero closing direction), along the hand's closing directions: the start
+    # open_fraction of the way to the open pose, the target squeeze_fraction of the grasp's distance from it past the grasp
+    OPEN_POSE = "open_pose"
+    # every joint, as D(R,O)'s controller: its closing sense the one that, at the grasp, brings the primitives it
+    # moves towards the object's centre of mass; the start open_fraction of the way to the opening limit, the
+    # target squeeze_fraction of the way to the closing limit
+    TOWARD_OBJECT = "toward_object"
 
 
 class Cone(Choice):
@@ -134,7 +156,12 @@ class VerifyConfig:
     substeps: int = setting(2, min=1, cli=False, help="solver substeps per step")
     close_steps: int = setting(100, min=1, help="steps to close the hand")
     push_steps: int = setting(100, min=1, help="steps per push direction")
-    open_fraction: float = setting(0.25, min=0, max=1, cli=False, help="start this far from the grasp towards the open pose")
+    closing: Closing = setting(Closing.OPEN_POSE, choices=Closing, cli=False,
+                               help="which joints open and close, and how far: open_pose (the closing joints, from the hand's "
+                                    "open pose) or toward_object (every joint towards the object's centre, to its limits: "
+                                    "D(R,O)'s controller)")
+    open_fraction: float = setting(0.25, min=0, max=1, cli=False, help="start this far from the grasp towards the open pose "
+                                   "(toward_object: towards each joint's opening limit)")
     # D(R,O) opens every closing joint by open_fraction; a finger whose back then enters the object
     # throws it before anything closes (benchmarks/NOTES_verify.md). With a clearance each finger opens
     # only as far as it stays out of the object (on a grid of open_steps fractions up to open_fraction)
@@ -144,7 +171,8 @@ class VerifyConfig:
                                                 "every step of the way (none: every closing joint opens open_fraction, as D(R,O))")
     open_steps: int = setting(8, min=1, cli=False, help="with open_clearance: the opening is tried at open_fraction x k / "
                               "open_steps, k = 1 .. open_steps (each a forward-kinematics and depth pass)")
-    squeeze_fraction: float = setting(0.15, min=0, max=1, cli=False, help="drive target this far past the grasp, away from the open pose")
+    squeeze_fraction: float = setting(0.15, min=0, max=1, cli=False, help="drive target this far past the grasp, away from "
+                                      "the open pose (toward_object: this fraction of the way to each joint's closing limit)")
     force_scale: float = setting(0.5, min=0, help="push force in N per kg of object mass")
     max_displacement: float = setting(0.02, min=0, min_exclusive=True, help="stability threshold, m")
     max_rotation_deg: float | None = setting(None, min=0, option="--max-rotation",
@@ -174,6 +202,10 @@ class VerifyConfig:
     region_samples: int = setting(1024, min=1, cli=False, help="surface samples per region for the proximity checks")
     seed: int = setting(0, min=0, help="random seed of the region samples")
     batch: int | None = setting(None, min=1, help="grasps per batch, spanning objects (none: 4096 on a GPU, 128 on the CPU)")
+    second_opinion: bool = setting(False, cli=False, help="re-simulate every grasp the batch accepts in MuJoCo C (its own "
+                                   "contacts, one grasp at a time): a grasp succeeds only if both simulators hold it")
+    second_opinion_substeps: int = setting(8, min=1, cli=False, help="MuJoCo C substeps per step of the second opinion "
+                                           "(8: 1.25 ms, the cross-check's default)")
 
     def __post_init__(self):
         validate(self)
@@ -194,6 +226,48 @@ def _protocol(cfg) -> dict:
     out = {k: d.get(k, base[k]) for k in ("mode", "directions", "dt", "push_steps", "force_scale", "max_displacement")}
     out["mode"] = str(getattr(out["mode"], "value", out["mode"]))
     return out
+
+
+def closing_sense(hand, root_pos, root_quat, q, centre, eps: float = 1e-4) -> np.ndarray:
+    """(N, dof) +1 where raising a joint at the grasp brings the primitives it moves towards ``centre``
+    (N, 3) (their mean distance to it falls), -1 where it takes them away; in the grasp's frame (the
+    object's). D(R,O)'s controller picks each joint's closing sense this way, from its link's direction."""
+    from .adapt import _geom_moved_by
+
+    q = hand.check_q(q)
+    moved = _geom_moved_by(hand).astype(bool)  # (geom, dof)
+    links = np.array([g.link for g in hand.geoms], np.int64)
+    local = np.array([g.pose.p for g in hand.geoms], np.float64)
+    centre = np.asarray(centre, np.float64).reshape(-1, 3)
+
+    def distance(qq):
+        R, P = hand.fk_numpy(root_pos, root_quat, qq)
+        x = np.einsum("ngij,gj->ngi", R[:, links], local) + P[:, links]
+        return np.linalg.norm(x - centre[:, None], axis=-1)  # (N, geom)
+
+    d0, sense = distance(q), np.ones(q.shape)
+    for a in np.nonzero(moved.any(axis=0))[0]:
+        qq = q.copy()
+        qq[:, a] += eps
+        sense[:, a] = np.where((distance(qq) - d0)[:, moved[:, a]].mean(axis=1) <= 0, 1.0, -1.0)
+    return sense
+
+
+def closing_ends(hand, cfg, root_pos, root_quat, q, centre) -> tuple[np.ndarray, np.ndarray]:
+    """(N, dof) each, where the joints open towards and how far they close under ``cfg.closing``: the start
+    is ``q + opening x (open_end - q)``, the drive target ``q + squeeze_fraction x close_step``, both clipped
+    to the limits. ``open_pose``: the closing joints from the hand's open pose (``close_step = q - open``),
+    the others stay; ``toward_object``: every joint between its limits, its sense from :func:`closing_sense`
+    (``centre`` (N, 3), the object's centre of mass in the grasp's frame; ``close_step`` runs to the
+    closing limit)."""
+    q = hand.check_q(q)
+    if Closing(cfg.closing) == Closing.OPEN_POSE:
+        closing = (hand.close_direction != 0).astype(np.float64)
+        q_open = hand.open_pose[None] * closing + q * (1.0 - closing)
+        return q_open, q - q_open
+    closes_up = closing_sense(hand, root_pos, root_quat, q, centre) > 0
+    lo, hi = np.broadcast_to(hand.lower, q.shape), np.broadcast_to(hand.upper, q.shape)
+    return np.where(closes_up, lo, hi), np.where(closes_up, hi, lo) - q
 
 
 def push_reach(cfg) -> np.ndarray:
@@ -303,7 +377,7 @@ class MixedVerifier:
         import newton
 
         self.cfg = cfg = cfg or VerifyConfig()
-        self.hand = hand
+        self.hand, self.hand_usd = hand, str(hand_usd)
         self.device = wp.get_device(device)
         self.objects = [(str(p), a) for p, a in objects]
         self.grasp_object = np.asarray(grasp_object, np.int64).reshape(-1)
@@ -608,14 +682,14 @@ class MixedVerifier:
         rep = self.rep
         rp, rq, qa = (np.repeat(a, rep, 0) for a in (rp, rq, qa))
         W = self.worlds
-        # opening and squeezing move only the closing joints (non-zero closing direction)
-        closing = (h.close_direction != 0).astype(np.float64)
-        q_open = h.open_pose[None] * closing + qa * (1.0 - closing)
+        # where each joint opens to at the start and closes towards (verify.closing)
+        com = np.array([a.center_of_mass for _, a in self.objects], np.float64)[self.world_object]
+        q_open, close_step = closing_ends(h, cfg, rp, rq, qa, com)
         q_grasp = h.full_q(qa)
         m, s0 = self.model, self.states[0]
         opening = self._start_opening(rp, rq, qa, q_open)  # (W, dof) per joint: how far it opens
         q_start = h.full_q(np.clip(qa + opening * (q_open - qa), h.lower, h.upper))
-        q_target = h.full_q(np.clip(qa + cfg.squeeze_fraction * (qa - q_open), h.lower, h.upper))
+        q_target = h.full_q(np.clip(qa + cfg.squeeze_fraction * close_step, h.lower, h.upper))
 
         # initial penetration at the grasp as given
         Qg = self._world_q(rp, rq, q_grasp)
@@ -690,6 +764,8 @@ class MixedVerifier:
             finger_d, pen, opening = finger_d[idx], pen[idx], opening[idx]
             grasp_finger_d, closing_disp = grasp_finger_d[idx], closing_disp[idx]
         out = self._judge(self.grasp_object[:n], disp[:n], rot[:n], pen[:n], finger_d[:n], avoid_d[:n])
+        if cfg.second_opinion and cfg.backend != Backend.MUJOCO_CPU:
+            out.update(self._second_opinion(out, root_pos[:n], root_quat[:n], q[:n]))
         # not saved in results files: where a grasp was lost (benchmarks/eval_grasps.py reports them)
         out["start_opening"] = opening[:n]  # (n, dof): the fraction each joint started opened
         # (n, F) m and (n,): the functional check at the grasp as given, each object's grasps by its own region
@@ -702,6 +778,30 @@ class MixedVerifier:
         if rec_worlds:
             out["recordings"] = {w // rep: self._recording(np.array(frames[w]), rp[w], rq[w]) for w in rec_worlds}
         return out
+
+    def _second_opinion(self, out, root_pos, root_quat, q) -> dict:
+        """The grasps of ``out`` (this batch's verdicts) that succeed, re-simulated one at a time in MuJoCo C
+        (:func:`cordex_warp.crosscheck.simulate_reference`, ``second_opinion_substeps`` per step): those it does
+        not hold (unstable or ejected there) fail, their failure naming it. Returns ``second_opinion`` (n,) int8
+        (``OPINION_*``), ``success`` and ``failure``."""
+        from .crosscheck import simulate_reference
+
+        n = len(q)
+        opinion, success = np.full(n, OPINION_NONE, np.int8), np.asarray(out["success"], bool).copy()
+        failure = [str(f) for f in out["failure"]]
+        asked = np.nonzero(success)[0]
+        if len(asked):
+            ref = simulate_reference(self.hand, self.hand_usd, self.objects, self.grasp_object[:n][asked], root_pos[asked],
+                                     root_quat[asked], q[asked], self.cfg, self.cfg.second_opinion_substeps, self.device)
+            held = ref["stable"] & ~ref["ejected"]
+            opinion[asked] = np.where(held, OPINION_ACCEPTED, OPINION_REJECTED)
+            bound = self.cfg.max_displacement
+            for i, j in enumerate(asked.tolist()):
+                if not held[i]:
+                    success[j] = False
+                    dirs = [d for d, x in zip(self.cfg.directions, ref["displacement"][i]) if not x < bound]
+                    failure[j] = f"second_opinion:{'ejected' if ref['ejected'][i] else 'unstable'}:{','.join(dirs) or 'rotation'}"
+        return {"second_opinion": opinion, "success": success, "failure": failure_array(failure)}
 
     @staticmethod
     def _by_object(grasp_object, fn) -> dict:
@@ -816,7 +916,7 @@ def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pe
     return {"success": stable & ~ejected & functional & ~avoid & pen_ok, "stable": stable, "functional": functional, "avoid_contact": avoid,
             "displacement": disp, "rotation": rot, "penetration": pen.astype(np.float64), "finger_distance": finger_d,
             "avoid_distance": avoid_d.astype(np.float64), "failure": failure_array(failure),
-            "ejected": ejected}
+            "ejected": ejected, "second_opinion": np.full(n, OPINION_NONE, np.int8)}  # asked afterwards, if at all
 
 
 # ----------------------------------------------------------------------------------- job
@@ -847,16 +947,20 @@ class VerifyResults:
 
     @staticmethod
     def load(path: str) -> "VerifyResults":
-        v1 = RESULT_ARRAYS[:-1]  # version 1 had no "ejected"
+        v1 = RESULT_ARRAYS[:-2]  # version 1 had no "ejected", versions 1 and 2 no "second_opinion"
         meta, arrays = load_npz_with_meta(path, v1, FORMAT, VERSION, "verification results")
+        version = int(meta.get("version", 0))
         try:
-            if int(meta.get("version", 0)) >= 2:
-                with np.load(path, allow_pickle=False) as z:
-                    if "ejected" not in z.files:
-                        raise CordexError(path, "verification results lack the array ejected")
-                    arrays["ejected"] = z["ejected"]
-            else:  # derived from the displacements under the file's own protocol
+            with np.load(path, allow_pickle=False) as z:
+                for key, since in (("ejected", 2), ("second_opinion", 3)):
+                    if version >= since:
+                        if key not in z.files:
+                            raise CordexError(path, f"verification results lack the array {key}")
+                        arrays[key] = z[key]
+            if version < 2:  # derived from the displacements under the file's own protocol
                 arrays["ejected"] = ejections(arrays["displacement"], meta.get("protocol")).any(axis=-1)
+            if version < 3:
+                arrays["second_opinion"] = np.full(len(arrays["success"]), OPINION_NONE, np.int8)
         except CordexError:
             raise
         except (OSError, ValueError, TypeError, AttributeError) as e:
@@ -876,7 +980,8 @@ class VerifyResults:
     def counts(self) -> dict:
         a = self.arrays
         return {"grasps": len(self), "stable": int(a["stable"].sum()), "functional": int(a["functional"].sum()),
-                "avoid_contact": int(a["avoid_contact"].sum()), "success": int(a["success"].sum()), "ejected": int(a["ejected"].sum())}
+                "avoid_contact": int(a["avoid_contact"].sum()), "success": int(a["success"].sum()), "ejected": int(a["ejected"].sum()),
+                "second_opinion_rejected": int((a["second_opinion"] == OPINION_REJECTED).sum())}
 
 
 def _resolve_hand(meta: dict, hand_arg: str | None, grasps_path: str):

@@ -157,3 +157,51 @@ def test_disagreement_reasons_name_the_simulator_and_the_push():
     assert _reason(held, thrown, cfg, bound).startswith("MuJoCo C ejected the object (26.00 m after +x")
     assert _reason(held, nan, cfg, bound).startswith("MuJoCo C diverged")
     assert "does not match their own displacements" in _reason(dict(slid, stable=True), held, cfg, bound)
+
+
+def test_a_second_opinion_fails_the_grasps_mujoco_c_does_not_hold(tmp_path, hands, exported, device, monkeypatch):
+    """``verify.second_opinion``: only the grasps a batch accepts are re-simulated in MuJoCo C, and its
+    verdict is the cross-check's own; a grasp it does not hold fails, its failure naming the second
+    opinion, while the batch's own measurements stay; the results file and the job's counts keep it."""
+    from cordex_warp import crosscheck
+    from cordex_warp.scenes.object_usd import write_object_usd
+    from cordex_warp.verify import OPINION_ACCEPTED, OPINION_NONE, OPINION_REJECTED, Verifier, VerifyConfig, VerifyResults, verify_grasp_set
+
+    a = bar_asset()
+    obj = str(tmp_path / "bar.usda")
+    write_object_usd(a, obj)
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    cfg = VerifyConfig(**SHORT, second_opinion=True, second_opinion_substeps=2)
+    real, asked = crosscheck.simulate_reference, []
+
+    def spy(hand, hand_usd, objects, grasp_object, root_pos, *args, **kw):
+        asked.append(len(root_pos))
+        return real(hand, hand_usd, objects, grasp_object, root_pos, *args, **kw)
+
+    monkeypatch.setattr(crosscheck, "simulate_reference", spy)
+    v = Verifier(h, exported[("inspire", "usd")], obj, a, 3, cfg, device)
+    r = v.run(rp, rq, q)
+    assert asked == [1] and list(r["second_opinion"][1:]) == [OPINION_NONE] * 2  # the bad controls are never asked
+    ref = real(h, exported[("inspire", "usd")], [(obj, a)], [0], rp[:1], rq[:1], q[:1], cfg, 2, device)
+    held = bool(ref["stable"][0] and not ref["ejected"][0])
+    assert r["second_opinion"][0] == (OPINION_ACCEPTED if held else OPINION_REJECTED) and r["success"][0] == held
+
+    def never(hand, hand_usd, objects, grasp_object, root_pos, *args, **kw):
+        n = len(root_pos)
+        disp = np.zeros((n, 6))
+        disp[:, 1] = 0.05  # slid 5 cm under the +y push
+        return {"displacement": disp, "rotation": np.zeros((n, 6)), "stable": np.zeros(n, bool), "ejected": np.zeros(n, bool),
+                "runs_per_grasp": 1}
+
+    monkeypatch.setattr(crosscheck, "simulate_reference", never)
+    r = v.run(rp, rq, q)
+    assert list(r["second_opinion"]) == [OPINION_REJECTED, OPINION_NONE, OPINION_NONE] and not r["success"].any()
+    assert r["stable"][0] and r["functional"][0] and r["failure"][0] == "second_opinion:unstable:+y"
+    gp = _grasp_file(tmp_path / "g.npz", h, obj, rp, rq, q)
+    out = str(tmp_path / "res.npz")
+    s = verify_grasp_set(gp, out, cfg, device=device, batch=3)
+    assert s["success"] == 0 and s["second_opinion_rejected"] == 1
+    back = VerifyResults.load(out)
+    assert list(back.arrays["second_opinion"]) == [OPINION_REJECTED, OPINION_NONE, OPINION_NONE]
+    assert back.meta["protocol"]["second_opinion"] is True

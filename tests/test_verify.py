@@ -530,6 +530,16 @@ def test_results_files_keep_ejected_and_older_ones_derive_it(tmp_path):
     np.savez(tmp_path / "v2_missing.npz", meta=np.array(json.dumps(meta)), **old)
     with pytest.raises(CordexError, match="ejected"):
         VerifyResults.load(str(tmp_path / "v2_missing.npz"))
+    # version 3 keeps the second opinion (version 2 files read as not asked); without it a version 3 file is broken
+    assert set(back.arrays["second_opinion"].tolist()) == {-1}
+    arrays["second_opinion"] = np.array([1, 0, -1, -1], np.int8)
+    VerifyResults(dict(meta, version=3), arrays).save(str(tmp_path / "v3.npz"))
+    v3 = VerifyResults.load(str(tmp_path / "v3.npz"))
+    assert v3.arrays["second_opinion"].tolist() == [1, 0, -1, -1] and v3.counts()["second_opinion_rejected"] == 1
+    no_opinion = {k: v for k, v in arrays.items() if k != "second_opinion"}
+    np.savez(tmp_path / "v3_missing.npz", meta=np.array(json.dumps(dict(meta, version=3))), **no_opinion)
+    with pytest.raises(CordexError, match="second_opinion"):
+        VerifyResults.load(str(tmp_path / "v3_missing.npz"))
 
 
 def test_verify_command_names_the_ejection_bound(tmp_path, monkeypatch):
@@ -749,3 +759,42 @@ def test_region_samples_are_the_geometry_modules_samples(bar):
         for k, mask in ((SET_FUNCTIONAL, a.region_mask("functional")), (SET_AVOID, a.region_mask("avoid")), (2, None)):
             want, _, _ = surface_samples(a.vertices, a.faces, 256, 5 + k, oversample=4, face_mask=mask)
             np.testing.assert_array_equal(pos[sets == k], want)
+
+
+def test_toward_object_closes_each_joint_the_way_that_brings_the_hand_onto_the_object(hands, exported, bar, device):
+    """``closing=toward_object`` (D(R,O)'s controller): on the bar grasp every Inspire joint the hand annotates
+    as closing closes the annotated way (towards the bar's centre), and the four fingers the other way for a
+    centre far behind the hand; the Shadow's proximal and middle flexion joints close towards the bar as
+    annotated. The start and target then run to each joint's limits."""
+    from cordex_warp.verify import VerifyConfig, closing_ends, closing_sense
+
+    h = hands["inspire"]
+    rp, rq, q = closing_grasp(h)
+    closing = np.nonzero(h.close_direction)[0]
+    front = closing_sense(h, rp[None], rq[None], q[None], np.zeros((1, 3)))[0]
+    np.testing.assert_array_equal(front[closing], np.sign(h.close_direction[closing]))
+    behind = closing_sense(h, rp[None], rq[None], q[None], np.array([[0.0, 0.35, 0.0]]))[0]  # 30 cm behind the palm
+    fingers = [h.actuated.index(j) for j in h.actuated if not j.startswith("thumb")]
+    assert len(fingers) == 4 and np.all(behind[fingers] == -1)
+    lo, step = closing_ends(h, VerifyConfig(closing="toward_object"), rp[None], rq[None], q[None], np.zeros((1, 3)))
+    np.testing.assert_array_equal(lo[0, closing], h.lower[closing])
+    np.testing.assert_allclose(q[closing] + step[0, closing], h.upper[closing])
+    # the default: the closing joints from the open pose (and as far past the grasp), the others stay
+    lo, step = closing_ends(h, VerifyConfig(), rp[None], rq[None], q[None], np.zeros((1, 3)))
+    still = np.nonzero(h.close_direction == 0)[0]
+    np.testing.assert_array_equal(lo[0, closing], h.open_pose[closing])
+    np.testing.assert_allclose(step[0, closing], q[closing] - h.open_pose[closing])
+    np.testing.assert_array_equal(lo[0, still], q[still])
+    assert np.all(step[0, still] == 0)
+
+    s = hands["shadow"]
+    rp, rq, q = closing_grasp(s)
+    front = closing_sense(s, rp[None], rq[None], q[None], np.zeros((1, 3)))[0]
+    flex = [s.actuated.index(f"{f}J{k}") for f in ("FF", "MF", "RF", "LF") for k in (2, 1)]
+    np.testing.assert_array_equal(front[flex], np.sign(s.close_direction[flex]))
+    # in the verifier (a batch shorter than the model: padding worlds too), the opened and moved-away controls still fail
+    from cordex_warp.verify import Verifier
+
+    rp, rq, q = _variants(h)
+    r = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 4, VerifyConfig(**SHORT, closing="toward_object"), device).run(rp, rq, q)
+    assert len(r["success"]) == 3 and not r["success"][1:].any() and r["penetration"][0] < 0.01
