@@ -17,7 +17,8 @@ results' geometric checks: ``functional`` (designated fingers on the functional 
 closing), ``avoid_contact`` and the initial penetration are taken from the results, not re-measured
 (they are geometric queries of the same code on the closed pose, not of the contact model). So the
 two success verdicts differ exactly where ``stable`` differs on a grasp that passes the geometric
-checks.
+checks. Results made with ``verify.second_opinion`` are compared by the batch's own verdict (a grasp
+the second opinion rejected counts as the batch's success).
 
 Returned (and ``cordex crosscheck --json``): the sample (``indices``: grasp indices of the grasp
 set), ``stable`` and ``success`` each with ``agree``, ``agreement`` (share of the sample), and the
@@ -166,12 +167,13 @@ def reference_config(protocol, substeps: int = 0) -> list:
 
 
 def simulate_reference(hand, hand_usd: str, objects, grasp_object, root_pos, root_quat, q, protocol, substeps: int = 0,
-                       device=None, log=None) -> dict:
+                       device=None, log=None, models: dict | None = None) -> dict:
     """Grasps re-simulated one at a time in MuJoCo C (its own contacts) under ``protocol`` with
     ``substeps`` per step (:func:`reference_config`): ``objects`` ``(object_usd, asset)`` pairs,
     ``grasp_object[i]`` the object of grasp ``i``. Returns per grasp ``displacement`` (n, D) m,
     ``rotation`` (n, D) degrees (``protocol.directions`` order), ``stable``, ``ejected`` (n,) as the
-    protocol judges them, and ``runs_per_grasp``; ``log(i, stable)`` hears each grasp."""
+    protocol judges them, and ``runs_per_grasp``; ``log(i, stable)`` hears each grasp. ``models``, a dict
+    the caller keeps, holds the MuJoCo C models built (by object file) for the next call."""
     from .verify import Verifier
 
     cfgs = reference_config(protocol, substeps)
@@ -183,9 +185,11 @@ def simulate_reference(hand, hand_usd: str, objects, grasp_object, root_pos, roo
         p, asset = objects[o]
         if asset.mass <= 0:
             raise CordexError(p, "object has no mass")
-        models = [Verifier(hand, hand_usd, p, asset, 1, c, device) for c in cfgs]
+        built = (models or {}).get(p) or [Verifier(hand, hand_usd, p, asset, 1, c, device) for c in cfgs]
+        if models is not None:
+            models[p] = built
         for j in np.nonzero(grasp_object == o)[0]:
-            runs = [m.run(root_pos[j:j + 1], root_quat[j:j + 1], q[j:j + 1]) for m in models]
+            runs = [m.run(root_pos[j:j + 1], root_quat[j:j + 1], q[j:j + 1]) for m in built]
             out["displacement"][j] = np.concatenate([x["displacement"][0] for x in runs])
             out["rotation"][j] = np.concatenate([x["rotation"][0] for x in runs])
             out["stable"][j] = all(bool(x["stable"][0]) for x in runs)
@@ -265,7 +269,8 @@ def crosscheck(results_path: str, grasps_path: str | None = None, *, sample: int
     seconds = time.perf_counter() - t0
 
     b_stable = arr["stable"][rows].astype(bool)
-    b_success = arr["success"][rows].astype(bool)
+    # the batch's own verdict: where a second opinion (verify.second_opinion) rejected a grasp, the batch had accepted it
+    b_success = arr["success"][rows].astype(bool) | (np.asarray(arr["second_opinion"])[rows] == 0)
     pen = np.asarray(arr["penetration"][rows], np.float64)
     pen_ok = np.ones(len(rows), bool) if protocol.max_penetration is None else pen <= protocol.max_penetration
     geometric = arr["functional"][rows].astype(bool) & ~arr["avoid_contact"][rows].astype(bool) & pen_ok

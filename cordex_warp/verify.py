@@ -199,6 +199,8 @@ class VerifyConfig:
                               help="MuJoCo frictional-to-normal impedance ratio (1 lets held objects slip)")
     integrator: Integrator = setting(Integrator.IMPLICITFAST, choices=Integrator, cli=False, help="MuJoCo integrator")
     contacts_per_world: int = setting(128, min=1, cli=False, help="contact slots per world")
+    multiccd: bool = setting(False, cli=False, help="MuJoCo's own contacts (mujoco_cpu, mujoco_warp): several contacts per "
+                             "convex pair (MuJoCo's multiccd) instead of one")
     region_samples: int = setting(1024, min=1, cli=False, help="surface samples per region for the proximity checks")
     seed: int = setting(0, min=0, help="random seed of the region samples")
     batch: int | None = setting(None, min=1, help="grasps per batch, spanning objects (none: 4096 on a GPU, 128 on the CPU)")
@@ -213,6 +215,11 @@ class VerifyConfig:
             raise CordexError("verify.directions", "needs at least one direction")
         if self.max_penetration is not None and self.max_penetration < 0:
             self.max_penetration = None
+        if self.second_opinion and self.backend == Backend.MUJOCO_CPU:
+            raise CordexError("verify.second_opinion", "asks MuJoCo C again: it has nothing to add to backend mujoco_cpu")
+        if self.closing == Closing.TOWARD_OBJECT and self.open_clearance is not None:
+            raise CordexError("verify.open_clearance", "opens the closing chains only; it does not combine with "
+                                                       "closing=toward_object, which opens every joint")
 
     def to_dict(self) -> dict:
         return to_dict(self)
@@ -230,8 +237,9 @@ def _protocol(cfg) -> dict:
 
 def closing_sense(hand, root_pos, root_quat, q, centre, eps: float = 1e-4) -> np.ndarray:
     """(N, dof) +1 where raising a joint at the grasp brings the primitives it moves towards ``centre``
-    (N, 3) (their mean distance to it falls), -1 where it takes them away; in the grasp's frame (the
-    object's). D(R,O)'s controller picks each joint's closing sense this way, from its link's direction."""
+    (N, 3) (their mean distance to it falls), -1 where it takes them away (+1 for a joint that moves no
+    primitive); in the grasp's frame (the object's). D(R,O)'s controller picks each joint's closing sense
+    this way, from its link's direction."""
     from .adapt import _geom_moved_by
 
     q = hand.check_q(q)
@@ -435,7 +443,7 @@ class MixedVerifier:
             m, use_mujoco_contacts=own, use_mujoco_cpu=cpu, solver="newton", integrator=cfg.integrator.value, cone=cfg.cone.value,
             iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, impratio=cfg.impratio,
             nconmax=cfg.contacts_per_world,
-            njmax=4 * cfg.contacts_per_world)
+            njmax=4 * cfg.contacts_per_world, **({"enable_multiccd": True} if cfg.multiccd else {}))
         opt = getattr(getattr(self.solver, "mjw_model", None), "opt", None)
         if opt is not None and hasattr(opt, "warn_overflow"):  # an unconverged line search is not an error here
             try:
@@ -791,16 +799,18 @@ class MixedVerifier:
         failure = [str(f) for f in out["failure"]]
         asked = np.nonzero(success)[0]
         if len(asked):
+            if not hasattr(self, "_reference_models"):
+                self._reference_models = {}  # MuJoCo C models by object file, kept for the next batches
             ref = simulate_reference(self.hand, self.hand_usd, self.objects, self.grasp_object[:n][asked], root_pos[asked],
-                                     root_quat[asked], q[asked], self.cfg, self.cfg.second_opinion_substeps, self.device)
+                                     root_quat[asked], q[asked], self.cfg, self.cfg.second_opinion_substeps, self.device,
+                                     models=self._reference_models)
             held = ref["stable"] & ~ref["ejected"]
             opinion[asked] = np.where(held, OPINION_ACCEPTED, OPINION_REJECTED)
-            bound = self.cfg.max_displacement
+            why = stability_failures(self.cfg, ref["displacement"], ref["rotation"])
             for i, j in enumerate(asked.tolist()):
                 if not held[i]:
                     success[j] = False
-                    dirs = [d for d, x in zip(self.cfg.directions, ref["displacement"][i]) if not x < bound]
-                    failure[j] = f"second_opinion:{'ejected' if ref['ejected'][i] else 'unstable'}:{','.join(dirs) or 'rotation'}"
+                    failure[j] = "second_opinion:" + why[i]
         return {"second_opinion": opinion, "success": success, "failure": failure_array(failure)}
 
     @staticmethod
@@ -880,18 +890,38 @@ def region_check(cfg: VerifyConfig, fingers, designated_fingers, has_functional:
     return finger_d, far, functional
 
 
+def _bad_directions(cfg: VerifyConfig, disp, rot) -> tuple[np.ndarray, np.ndarray]:
+    """(n, D) each: the directions in which the object moved too far (NaN counts as too far) or, if judged,
+    turned too far; and those in which it was thrown (:func:`ejections`, a subset)."""
+    bad_dir = ~(disp < cfg.max_displacement)
+    if cfg.max_rotation_deg is not None:
+        bad_dir |= ~(rot < cfg.max_rotation_deg)
+    return bad_dir, ejections(disp, cfg)
+
+
+def stability_failures(cfg: VerifyConfig, disp, rot) -> list[str]:
+    """Per grasp, what the displacements ``disp`` and rotations ``rot`` (n, D) fail of the stability check:
+    "unstable:+x,+y" and ";ejected:..." where thrown, "" where stable."""
+    bad_dir, thrown = _bad_directions(cfg, disp, rot)
+    out = []
+    for i in range(len(disp)):
+        why = []
+        if bad_dir[i].any():
+            why.append("unstable:" + ",".join(d for c, d in enumerate(cfg.directions) if bad_dir[i, c]))
+        if thrown[i].any():
+            why.append("ejected:" + ",".join(d for c, d in enumerate(cfg.directions) if thrown[i, c]))
+        out.append(";".join(why))
+    return out
+
+
 def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pen, finger_d, avoid_d) -> dict:
     """Per-grasp results (the module docstring's arrays, less ``grasp_index``) from what a batch measured:
     ``disp``, ``rot`` (n, D) per direction, ``pen`` (n,), ``finger_d`` (n, F) per hand finger (``fingers``),
     ``avoid_d`` (n,); ``has_set``: whether the object has a functional region, an avoidance region (and a surface)."""
     n = len(disp)
-    # per direction: moved too far (NaN counts as too far) or, if judged, turned too far
-    bad_dir = ~(disp < cfg.max_displacement)
-    if cfg.max_rotation_deg is not None:
-        bad_dir |= ~(rot < cfg.max_rotation_deg)
-    stable = ~bad_dir.any(axis=1)
-    thrown = ejections(disp, cfg)  # (n, D); implies bad_dir
-    ejected = thrown.any(axis=1)
+    bad_dir, thrown = _bad_directions(cfg, disp, rot)
+    stable, ejected = ~bad_dir.any(axis=1), thrown.any(axis=1)
+    why_unstable = stability_failures(cfg, disp, rot)
     finger_d, far, functional = region_check(cfg, fingers, designated_fingers, has_set[SET_FUNCTIONAL], finger_d)
     designated = [f for f in designated_fingers if f in fingers]  # far's columns
     if has_set[SET_AVOID]:
@@ -901,11 +931,7 @@ def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pe
     pen_ok = np.ones(n, bool) if cfg.max_penetration is None else pen <= cfg.max_penetration
     failure = []
     for i in range(n):
-        why = []
-        if not stable[i]:
-            why.append("unstable:" + ",".join(d for c, d in enumerate(cfg.directions) if bad_dir[i, c]))
-        if ejected[i]:
-            why.append("ejected:" + ",".join(d for c, d in enumerate(cfg.directions) if thrown[i, c]))
+        why = [why_unstable[i]] if why_unstable[i] else []
         if not functional[i]:
             why.append("not_functional:" + ",".join(f for j, f in enumerate(designated) if far[i, j]))
         if avoid[i]:
@@ -1286,4 +1312,5 @@ def load_results(path: str) -> tuple[dict, dict]:
 
 __all__ = ["VerifyConfig", "VerifyMode", "Backend", "Direction", "Verifier", "MixedVerifier", "VerifyResults", "verify_grasp_set",
            "verify_job", "verify_shard", "verify_shards", "pack_sets", "default_batch", "load_results", "DIRECTIONS", "push_reach",
-           "ejection_bound", "ejections", "describe_ejections", "judge", "failure_array", "EJECTION_SAFETY"]
+           "ejection_bound", "ejections", "describe_ejections", "judge", "stability_failures", "failure_array", "EJECTION_SAFETY",
+           "Closing", "closing_sense", "closing_ends", "OPINION_NONE", "OPINION_REJECTED", "OPINION_ACCEPTED"]

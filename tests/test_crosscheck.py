@@ -197,7 +197,8 @@ def test_a_second_opinion_fails_the_grasps_mujoco_c_does_not_hold(tmp_path, hand
     monkeypatch.setattr(crosscheck, "simulate_reference", never)
     r = v.run(rp, rq, q)
     assert list(r["second_opinion"]) == [OPINION_REJECTED, OPINION_NONE, OPINION_NONE] and not r["success"].any()
-    assert r["stable"][0] and r["functional"][0] and r["failure"][0] == "second_opinion:unstable:+y"
+    # named as judge names it: under the short protocol's pushes a 5 cm slide is beyond their reach, so thrown too
+    assert r["stable"][0] and r["functional"][0] and r["failure"][0] == "second_opinion:unstable:+y;ejected:+y"
     gp = _grasp_file(tmp_path / "g.npz", h, obj, rp, rq, q)
     out = str(tmp_path / "res.npz")
     s = verify_grasp_set(gp, out, cfg, device=device, batch=3)
@@ -205,3 +206,7 @@ def test_a_second_opinion_fails_the_grasps_mujoco_c_does_not_hold(tmp_path, hand
     back = VerifyResults.load(out)
     assert list(back.arrays["second_opinion"]) == [OPINION_REJECTED, OPINION_NONE, OPINION_NONE]
     assert back.meta["protocol"]["second_opinion"] is True
+    # the cross-check of such results compares the batch's own verdict: the grasp it accepted, MuJoCo C did not
+    c = crosscheck.crosscheck(out, gp, sample=3, substeps=2, device=device)
+    first = next(r for r in c["per_grasp"] if r["grasp_index"] == 0)
+    assert first["batched_success"] and not first["reference_success"] and c["success"]["batched_only"] == 1

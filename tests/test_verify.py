@@ -792,9 +792,24 @@ def test_toward_object_closes_each_joint_the_way_that_brings_the_hand_onto_the_o
     front = closing_sense(s, rp[None], rq[None], q[None], np.zeros((1, 3)))[0]
     flex = [s.actuated.index(f"{f}J{k}") for f in ("FF", "MF", "RF", "LF") for k in (2, 1)]
     np.testing.assert_array_equal(front[flex], np.sign(s.close_direction[flex]))
-    # in the verifier (a batch shorter than the model: padding worlds too), the opened and moved-away controls still fail
+    # in the verifier (a batch shorter than the model: a padding world too) the drives aim at those targets, each
+    # world's sense taken towards its own object's centre of mass; the two controllers aim differently
     from cordex_warp.verify import Verifier
 
     rp, rq, q = _variants(h)
-    r = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 4, VerifyConfig(**SHORT, closing="toward_object"), device).run(rp, rq, q)
-    assert len(r["success"]) == 3 and not r["success"][1:].any() and r["penetration"][0] < 0.01
+    com = np.repeat(bar[0].center_of_mass[None], 3, 0)
+    targets = []
+    for closing in ("toward_object", "open_pose"):
+        v = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 4, VerifyConfig(**SHORT, closing=closing), device)
+        r = v.run(rp, rq, q)
+        assert len(r["success"]) == 3 and not r["success"][1:].any()  # the opened and moved-away controls still fail
+        _, step = closing_ends(h, v.cfg, rp, rq, q, com)
+        want = h.full_q(np.clip(q + v.cfg.squeeze_fraction * step, h.lower, h.upper))
+        got = v.control.joint_target_q.numpy().reshape(4, -1)[:3, v.tables.joint_coord]
+        np.testing.assert_allclose(got, want, atol=1e-6)
+        targets.append(want)
+    assert np.abs(targets[0] - targets[1]).max() > 0.05
+    with pytest.raises(CordexError, match="open_clearance"):
+        VerifyConfig(closing="toward_object", open_clearance=0.0005)
+    with pytest.raises(CordexError, match="second_opinion"):
+        VerifyConfig(backend="mujoco_cpu", second_opinion=True)
