@@ -954,6 +954,10 @@ class VerifyResults:
     meta: dict
     arrays: dict
 
+    def __post_init__(self):
+        if "second_opinion" not in self.arrays and "success" in self.arrays:  # verdicts made without one: none asked
+            self.arrays["second_opinion"] = np.full(len(self.arrays["success"]), OPINION_NONE, np.int8)
+
     def __len__(self) -> int:
         return len(self.arrays["success"])
 
