@@ -389,6 +389,7 @@ class MixedVerifier:
         self.device = wp.get_device(device)
         self.objects = [(str(p), a) for p, a in objects]
         self.grasp_object = np.asarray(grasp_object, np.int64).reshape(-1)
+        self._reference_models = {}  # the second opinion's MuJoCo C models by object file, built on first use
         self.num_grasps = len(self.grasp_object)
         self.num_dirs = len(cfg.directions)
         self.rep = self.num_dirs if cfg.mode == "parallel" else 1
@@ -407,6 +408,8 @@ class MixedVerifier:
             raise CordexError("verify", "the mujoco_cpu backend simulates one world: use batches of one grasp")
         # (world,) the object of each world: a grasp's worlds (one per direction in parallel mode) are consecutive
         self.world_object = np.repeat(self.grasp_object, self.rep)
+        # (world, 3) each world's object's centre of mass in its frame (verify.closing=toward_object closes towards it)
+        self.world_com = np.array([a.center_of_mass for _, a in self.objects], np.float64)[self.world_object]
 
         hb = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
         newton.solvers.SolverMuJoCo.register_custom_attributes(hb)
@@ -691,8 +694,7 @@ class MixedVerifier:
         rp, rq, qa = (np.repeat(a, rep, 0) for a in (rp, rq, qa))
         W = self.worlds
         # where each joint opens to at the start and closes towards (verify.closing)
-        com = np.array([a.center_of_mass for _, a in self.objects], np.float64)[self.world_object]
-        q_open, close_step = closing_ends(h, cfg, rp, rq, qa, com)
+        q_open, close_step = closing_ends(h, cfg, rp, rq, qa, self.world_com)
         q_grasp = h.full_q(qa)
         m, s0 = self.model, self.states[0]
         opening = self._start_opening(rp, rq, qa, q_open)  # (W, dof) per joint: how far it opens
@@ -799,14 +801,12 @@ class MixedVerifier:
         failure = [str(f) for f in out["failure"]]
         asked = np.nonzero(success)[0]
         if len(asked):
-            if not hasattr(self, "_reference_models"):
-                self._reference_models = {}  # MuJoCo C models by object file, kept for the next batches
             ref = simulate_reference(self.hand, self.hand_usd, self.objects, self.grasp_object[:n][asked], root_pos[asked],
                                      root_quat[asked], q[asked], self.cfg, self.cfg.second_opinion_substeps, self.device,
                                      models=self._reference_models)
             held = ref["stable"] & ~ref["ejected"]
             opinion[asked] = np.where(held, OPINION_ACCEPTED, OPINION_REJECTED)
-            why = stability_failures(self.cfg, ref["displacement"], ref["rotation"])
+            why = stability_failures(self.cfg, *_bad_directions(self.cfg, ref["displacement"], ref["rotation"]))
             for i, j in enumerate(asked.tolist()):
                 if not held[i]:
                     success[j] = False
@@ -899,12 +899,11 @@ def _bad_directions(cfg: VerifyConfig, disp, rot) -> tuple[np.ndarray, np.ndarra
     return bad_dir, ejections(disp, cfg)
 
 
-def stability_failures(cfg: VerifyConfig, disp, rot) -> list[str]:
-    """Per grasp, what the displacements ``disp`` and rotations ``rot`` (n, D) fail of the stability check:
+def stability_failures(cfg: VerifyConfig, bad_dir, thrown) -> list[str]:
+    """Per grasp, what :func:`_bad_directions` found (``bad_dir``, ``thrown`` (n, D)) as failure text:
     "unstable:+x,+y" and ";ejected:..." where thrown, "" where stable."""
-    bad_dir, thrown = _bad_directions(cfg, disp, rot)
     out = []
-    for i in range(len(disp)):
+    for i in range(len(bad_dir)):
         why = []
         if bad_dir[i].any():
             why.append("unstable:" + ",".join(d for c, d in enumerate(cfg.directions) if bad_dir[i, c]))
@@ -921,7 +920,7 @@ def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pe
     n = len(disp)
     bad_dir, thrown = _bad_directions(cfg, disp, rot)
     stable, ejected = ~bad_dir.any(axis=1), thrown.any(axis=1)
-    why_unstable = stability_failures(cfg, disp, rot)
+    why_unstable = stability_failures(cfg, bad_dir, thrown)
     finger_d, far, functional = region_check(cfg, fingers, designated_fingers, has_set[SET_FUNCTIONAL], finger_d)
     designated = [f for f in designated_fingers if f in fingers]  # far's columns
     if has_set[SET_AVOID]:
@@ -989,17 +988,16 @@ class VerifyResults:
                         arrays[key] = z[key]
             if version < 2:  # derived from the displacements under the file's own protocol
                 arrays["ejected"] = ejections(arrays["displacement"], meta.get("protocol")).any(axis=-1)
-            if version < 3:
-                arrays["second_opinion"] = np.full(len(arrays["success"]), OPINION_NONE, np.int8)
         except CordexError:
             raise
         except (OSError, ValueError, TypeError, AttributeError) as e:
             raise CordexError(path, f"not readable verification results ({str(e).splitlines()[0][:160] if str(e) else type(e).__name__})") from None
-        n = len(arrays["success"])
+        res = VerifyResults(meta, arrays)  # version 1 and 2 files: no second opinion was asked
+        n = len(res)
         for k in RESULT_ARRAYS:
-            if len(arrays[k]) != n:
-                raise CordexError(path, f"array '{k}' has {len(arrays[k])} rows, expected {n}")
-        return VerifyResults(meta, arrays)
+            if len(res.arrays[k]) != n:
+                raise CordexError(path, f"array '{k}' has {len(res.arrays[k])} rows, expected {n}")
+        return res
 
     @staticmethod
     def concat(parts: list["VerifyResults"], meta: dict) -> "VerifyResults":
