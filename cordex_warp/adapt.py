@@ -394,7 +394,7 @@ class Adapter:
         h = self.hand
         f = self.cfg.pregrasp_fraction if fraction is None else fraction
         q = res["q"]
-        closing = (h.close_direction != 0).astype(np.float64)
+        closing = h.squeeze_joints.astype(np.float64)
         q_open = h.open_pose[None] * closing + q * (1.0 - closing)
         qs = np.clip(q + f * (q_open - q), h.lower, h.upper)
         d = energy_data(self.model, res["object_index"], res["root_pos"], res["root_quat"], qs, res["hand_point"],
@@ -697,7 +697,8 @@ def adapt_job(cfg: AdaptConfig, hand: str | None, hand_file: str | None, objects
         shards.append(Shard(key=f"{name}/{g // step:05d}", args=args, inputs=tuple(inputs),
                             outputs=tuple(args["outputs"] if out_of is not None else [args["output"]]),
                             size=len(group) * cfg.num, gpu=1.0))
-    return StageJob(name="adapt", settings={"adapt": to_dict(cfg)}, shards=tuple(shards), fn=adapt_shard, unit="grasps")
+    return StageJob(name="adapt", settings={"adapt": to_dict(cfg)}, shards=tuple(shards), fn=adapt_shard, unit="grasps",
+                    defaults={"adapt": to_dict(AdaptConfig())})
 
 
 def adapt_files(hand_name: str, object_paths: list[str], contact_paths: list[str], num: int | None, out: str,

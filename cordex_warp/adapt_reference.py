@@ -156,7 +156,7 @@ class TorchEnergy:
         self.palm_point, self.palm_weight, self.fc_length = palm_point(hand), float(palm_weight), float(fc_length)
         self.pre_fraction, self.use_pre = float(pre_fraction), float(weights.get("pre", 0.0)) > 0.0
         self.open_pose = t(hand.open_pose)
-        self.close_mask = t((hand.close_direction != 0).astype(np.float64))
+        self.close_mask = t(hand.squeeze_joints.astype(np.float64))  # the joints the verifier opens and closes
         g = hand.geoms
         self.geom_link = torch.as_tensor([x.link for x in g], dtype=torch.long, device=self.device)
         self.geom_kind = torch.tensor([GEOM_KINDS[x.kind] for x in g], device=self.device)

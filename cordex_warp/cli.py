@@ -46,6 +46,8 @@ class _Group(click.Group):
             ctx.exit(2)
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if standalone_mode:
+            _native_stdout_to_stderr()
         try:
             rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except click.exceptions.UsageError as e:
@@ -61,6 +63,22 @@ class _Group(click.Group):
         if not standalone_mode:
             return rv
         sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _native_stdout_to_stderr():
+    """Keep stdout for the command's own output: native code writes to file descriptor 1 (MuJoCo Warp's kernels
+    print "solver iterations limit reached" with printf), which once put such lines before a ``--json`` document.
+    For the rest of the process descriptor 1 is stderr, and Python's ``sys.stdout`` (what ``click.echo`` writes)
+    the original stdout. Skipped where stdout is not descriptor 1 (an in-process runner's captured stream)."""
+    try:
+        if sys.stdout.fileno() != 1:
+            return
+        sys.stdout.flush()
+        keep = os.dup(1)
+    except (AttributeError, OSError, ValueError):
+        return
+    os.dup2(2, 1)
+    sys.stdout = os.fdopen(keep, "w", buffering=1, encoding=sys.stdout.encoding or "utf-8", errors="replace", closefd=True)
 
 
 def _warn(message: str):

@@ -456,7 +456,8 @@ def demos_job(cfg: DemoConfig, categories, folder_of):
     from .config import to_dict
     from .jobs import Shard, StageJob
 
-    return StageJob(name="demos", settings={"demo": to_dict(cfg)}, unit="demos", fn=demo_shard, shards=tuple(
+    return StageJob(name="demos", settings={"demo": to_dict(cfg)}, defaults={"demo": to_dict(DemoConfig())}, unit="demos",
+                    fn=demo_shard, shards=tuple(
         Shard(key=c, args={"category": c, "out": folder_of(c)}, outputs=tuple(os.path.join(folder_of(c), f) for f in DEMO_OUTPUTS),
               gpu=1 / 16) for c in categories))
 

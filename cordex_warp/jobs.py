@@ -79,6 +79,9 @@ class StageJob:
     shards: tuple
     fn: Callable  # fn(ctx: ShardContext, shard: Shard, settings: dict) -> dict (JSON-able summary)
     unit: str = "items"
+    # the settings at their defaults, in the same shape: a setting recorded on one side only (a run made by
+    # an older version, before the setting existed) counts as unchanged where it is at its default
+    defaults: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         keys = [s.key for s in self.shards]
@@ -539,10 +542,28 @@ def check_settings(ledger: Ledger, job: StageJob, redo_hint: str):
     rec = ledger.stage(job.name)
     if rec is None or rec.get("settings_hash") == settings_hash(job.settings):
         return
-    old, new = _flat(rec.get("settings") or {}), _flat(job.settings)
-    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    diff = settings_differences(rec.get("settings") or {}, job.settings, job.defaults)
+    if not diff and rec.get("settings") is not None:
+        return
     raise CordexError(ledger.root, f"stage '{job.name}' was run here with other settings ({', '.join(diff) or 'changed'}); "
                                    f"{redo_hint}")
+
+
+def settings_differences(old: dict, new: dict, defaults: dict | None = None) -> list[str]:
+    """The dotted names of the settings that differ between two settings dicts. A setting only one side
+    records (one added, or one a run made by an older version did not have yet) differs unless its value
+    there is its value in ``defaults``: a new setting at its default leaves the work as it was."""
+    old, new, base = _flat(old), _flat(new), _flat(defaults or {})
+    missing = object()
+
+    def differs(k) -> bool:
+        a, b = old.get(k, missing), new.get(k, missing)
+        if a is not missing and b is not missing:
+            return a != b
+        present = b if a is missing else a
+        return k not in base or base[k] != present
+
+    return sorted(k for k in set(old) | set(new) if differs(k))
 
 
 def _flat(d: dict, prefix: str = "") -> dict:

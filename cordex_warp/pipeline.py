@@ -213,7 +213,8 @@ def _object_jobs(run: RunDir, s: RunSettings, device) -> dict:
     files = [("hand", f"hands/{h}.usda") for h in hands] + [("object", reg[i]["path"]) for i in ids]
     jobs["check"] = StageJob(name="check", settings={}, unit="files", fn=_check_shard, shards=tuple(
         Shard(key=rel, args={"kind": kind, "file": rel}, inputs=(rel,)) for kind, rel in files))
-    jobs["split"] = StageJob(name="split", settings={"split": to_dict(s.split)}, unit="objects", fn=_split_shard, shards=(
+    jobs["split"] = StageJob(name="split", settings={"split": to_dict(s.split)}, defaults={"split": to_dict(SplitConfig())},
+                             unit="objects", fn=_split_shard, shards=(
         Shard(key="split", args={"objects": [[i, reg[i]["category"]] for i in ids], "output": "split.json"},
               outputs=("split.json",), size=len(ids)),))
     cats = sorted({reg[i]["category"] for i in ids})
@@ -221,14 +222,16 @@ def _object_jobs(run: RunDir, s: RunSettings, device) -> dict:
     if s.contacts.source == ContactSource.DEMO:
         tj = transfer_job(s.transfer, lambda c: f"demos/{c}", [{"id": i, "object": reg[i]["path"], "category": reg[i]["category"]}
                                                                for i in ids], lambda i: f"contacts/{i}.json", run.root)
-        jobs["contacts"] = dataclasses.replace(tj, name="contacts", settings={"contacts": to_dict(s.contacts), **tj.settings})
+        jobs["contacts"] = dataclasses.replace(tj, name="contacts", settings={"contacts": to_dict(s.contacts), **tj.settings},
+                                               defaults={"contacts": to_dict(ContactsConfig()), **tj.defaults})
     else:
-        jobs["contacts"] = StageJob(name="contacts", settings={"contacts": to_dict(s.contacts)}, unit="objects", fn=_contacts_shard,
+        jobs["contacts"] = StageJob(name="contacts", settings={"contacts": to_dict(s.contacts)},
+                                    defaults={"contacts": to_dict(ContactsConfig())}, unit="objects", fn=_contacts_shard,
                                     shards=tuple(Shard(key=i, args={"object": reg[i]["path"], "output": f"contacts/{i}.json"},
                                                        inputs=(reg[i]["path"],), outputs=(f"contacts/{i}.json",)) for i in ids))
     objs = [{"id": i, "object": reg[i]["path"], "contacts": f"contacts/{i}.json"} for i in ids]
     adapt = [adapt_job(s.adapt, h, None, objs, out_of=lambda i, h=h: f"grasps/{h}/{i}.npz") for h in hands]
-    jobs["adapt"] = StageJob(name="adapt", settings=adapt[0].settings, unit="grasps", fn=adapt[0].fn,
+    jobs["adapt"] = StageJob(name="adapt", settings=adapt[0].settings, defaults=adapt[0].defaults, unit="grasps", fn=adapt[0].fn,
                              shards=tuple(x for j in adapt for x in j.shards))
     # per hand, the objects in id order packed whole into batches of up to verify.batch grasps (a
     # batch spans as many objects as fit, each world holding its grasp's object): one shard each,

@@ -368,7 +368,8 @@ def render_job(cfg: RenderConfig, objects: list[dict], folder: str = "") -> "Sta
             shards.append(Shard(key=f"{o['id']}/{c // cfg.shard_size:05d}",
                                 args={"object": o["object"], "object_id": o["id"], "first_view": c, "views": n, "output": out},
                                 inputs=(o["object"],), outputs=(out,), size=n, gpu=1.0))
-    return StageJob(name="render", settings={"render": to_dict(cfg)}, shards=tuple(shards), fn=render_shard, unit="views")
+    return StageJob(name="render", settings={"render": to_dict(cfg)}, shards=tuple(shards), fn=render_shard, unit="views",
+                    defaults={"render": to_dict(RenderConfig())})
 
 
 def render_shard(ctx, shard, settings) -> dict:

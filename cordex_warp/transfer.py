@@ -611,7 +611,8 @@ def transfer_job(cfg: TransferConfig, demo_of, objects: list[dict], out_of, root
         shards.append(Shard(key=o["id"], args=args, inputs=tuple(inputs), outputs=(args["output"],),
                             gpu=1 / 16))  # a few renders, then CPU matching: many share a GPU
     settings = dict(to_dict(cfg), weights=None)
-    return StageJob(name="transfer", settings={"transfer": settings}, shards=tuple(shards), fn=transfer_shard, unit="objects")
+    return StageJob(name="transfer", settings={"transfer": settings}, shards=tuple(shards), fn=transfer_shard, unit="objects",
+                    defaults={"transfer": dict(to_dict(TransferConfig()), weights=None)})
 
 
 def transfer_files(demo_folder: str, object_paths: list[str], out: str, cfg: TransferConfig | None = None, device=None,

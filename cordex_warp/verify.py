@@ -21,8 +21,9 @@ set's grasps in object order (:func:`verify_grasp_set`), or whole objects packed
 
 Protocol (defaults: D(R,O)'s Isaac Gym check, see ``../shared/REFERENCE.md``): joints PD-driven
 (ke 1000, kd 200), friction 3; start 25 % opened towards the hand's open pose, close for 100 steps
-towards a target 15 % past the grasp (away from the open pose), both along the closing joints only
-(those with a non-zero closing direction: abduction and thumb rotation stay at the grasp's values; with
+towards a target 15 % past the grasp (away from the open pose), both along the closing joints that press
+their pads only (``HandModel.squeeze_joints``: abduction, thumb rotation and the Shadow's THJ3, which swings
+the thumb across the palm sideways to its pads, stay at the grasp's values; with
 ``open_clearance``, off by default, each finger opens only as far as it stays out of the object;
 ``closing=toward_object``, off by default, is D(R,O)'s own controller instead: every joint, each closing the
 way that brings what it moves towards the object's centre, from 25 % of the way to its opening limit to a
@@ -120,7 +121,8 @@ class Direction(Choice):
 
 
 class Closing(Choice):
-    # the closing joints only (non-zero closing direction), along the hand's closing directions: the start
+    # the closing joints that press their pads (HandModel.squeeze_joints: those with a closing direction but the
+    # one that swings the Shadow's thumb across the palm), along the hand's closing directions: the start
     # open_fraction of the way to the open pose, the target squeeze_fraction of the grasp's distance from it past the grasp
     OPEN_POSE = "open_pose"
     # every joint, as D(R,O)'s controller: its closing sense the one that, at the grasp, brings the primitives it
@@ -270,7 +272,7 @@ def closing_ends(hand, cfg, root_pos, root_quat, q, centre) -> tuple[np.ndarray,
     closing limit)."""
     q = hand.check_q(q)
     if Closing(cfg.closing) == Closing.OPEN_POSE:
-        closing = (hand.close_direction != 0).astype(np.float64)
+        closing = hand.squeeze_joints.astype(np.float64)
         q_open = hand.open_pose[None] * closing + q * (1.0 - closing)
         return q_open, q - q_open
     closes_up = closing_sense(hand, root_pos, root_quat, q, centre) > 0
@@ -547,9 +549,9 @@ class MixedVerifier:
         from .adapt import _geom_moved_by
 
         h = self.hand
-        moved = _geom_moved_by(h) * (h.close_direction != 0)[None]  # (geom, actuator)
+        moved = _geom_moved_by(h) * h.squeeze_joints[None]  # (geom, actuator)
         chain = -np.ones(h.dof, np.int64)
-        closing = np.nonzero(h.close_direction)[0].tolist()
+        closing = np.nonzero(h.squeeze_joints)[0].tolist()
         parent = {a: a for a in closing}
 
         def root(a):
@@ -1207,7 +1209,8 @@ def verify_shard(ctx, shard, settings) -> dict:
 def verify_job(cfg: VerifyConfig, shards: list) -> "StageJob":  # noqa: F821
     from .jobs import StageJob
 
-    return StageJob(name="verify", settings={"verify": cfg.to_dict()}, shards=tuple(shards), fn=verify_shard, unit="grasps")
+    return StageJob(name="verify", settings={"verify": cfg.to_dict()}, shards=tuple(shards), fn=verify_shard, unit="grasps",
+                    defaults={"verify": VerifyConfig().to_dict()})
 
 
 def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None, device=None, batch: int | None = None,

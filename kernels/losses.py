@@ -675,7 +675,7 @@ class EnergyModel:
             sphere_start=sl_sph.start, num_spheres=sl_sph.stop - sl_sph.start,
             palm_point=palm_point(hand_model), palm_weight=float(palm_weight), fc_length=float(fc_length),
             open_pose=wp.array(hand_model.open_pose.astype(np.float32), dtype=float, device=dev),
-            close_mask=wp.array((hand_model.close_direction != 0).astype(np.float32), dtype=float, device=dev),
+            close_mask=wp.array(hand_model.squeeze_joints.astype(np.float32), dtype=float, device=dev),
             pre_fraction=float(pre_fraction), use_pre=float(weights.get("pre", 0.0)) > 0.0,
             touch_start=wp.array(np.asarray(touch_start, np.int32), dtype=wp.int32, device=dev),
             touch_idx=wp.array(np.asarray(touch_idx, np.int32), dtype=wp.int32, device=dev),

@@ -188,7 +188,9 @@ def test_optimiser_lowers_energy_keeps_limits_and_is_deterministic(hands, name, 
     cfg = AdaptConfig(num_samples=256, iterations=60, seed=11)
     r1 = Adapter(h, [box_asset()], [pinch_contacts()], device, cfg).run(4)
     r2 = Adapter(h, [box_asset()], [pinch_contacts()], device, AdaptConfig(num_samples=256, iterations=60, seed=11)).run(4)
-    assert np.median(r1["energy"]) < 0.5 * np.median(r1["energy_initial"])
+    # every grasp's energy falls by a quarter in 60 iterations (the Shadow's pinch with its thumb's pad, not its
+    # side, keeps the palm and the free fingers farther from the box: its stab and aux terms cannot fall as far)
+    assert np.all(r1["energy"] < 0.75 * r1["energy_initial"]), (r1["energy"], r1["energy_initial"])
     assert np.all(r1["q"] >= h.lower - 1e-6) and np.all(r1["q"] <= h.upper + 1e-6)
     assert_same_optimisation(r1, r2, on_cpu)
     assert np.all(r1["accepted_steps"] > 0)
@@ -406,16 +408,7 @@ def _finger_contact_oracle(h, r, i, f, mesh):
     return trimesh.proximity.closest_point(mesh, pts[0, sel])[1].min()
 
 
-SHADOW_BOX_PINCH = pytest.mark.xfail(strict=True, reason="open (issue 3): on the 5 cm box pinch the Shadow thumb "
-                                     "ends 1.6-3.1 mm from the surface with its pad candidates (its distal flexes "
-                                     "towards the link's -x, the pad candidates centre on -y)")
-INSPIRE_BOX_PINCH = pytest.mark.xfail(strict=True, reason="open (issue 3): on the 5 cm box pinch the auxiliary pull "
-                                      "presses the Inspire palm 1.3-3.5 mm into the box (measured since the palm face "
-                                      "points; aux 1500 / pen 6000 fix it but fewer generated-object grasps hold)")
-
-
-@pytest.mark.parametrize("what,name", [pytest.param("box", "inspire", marks=INSPIRE_BOX_PINCH),
-                                       pytest.param("box", "shadow", marks=SHADOW_BOX_PINCH),
+@pytest.mark.parametrize("what,name", [("box", "inspire"), ("box", "shadow"),
                                        ("box_regions", "inspire"), ("box_regions", "shadow"),
                                        ("cylinder", "inspire"), ("cylinder", "shadow"), ("syringe", "inspire"), ("syringe", "shadow"),
                                        ("drill", "inspire"), ("drill", "shadow"), ("spray_bottle", "inspire"), ("spray_bottle", "shadow")])
@@ -435,7 +428,9 @@ def test_most_grasps_touch_their_targets_without_penetrating(hands, name, what, 
     else:
         asset = generate_object(what, 0, 0)
         cs = from_regions(asset)
-    r = Adapter(h, [asset], [cs], device, AdaptConfig(num_samples=1024, iterations=300, seed=0)).run(8)
+    # the default object sampling of the penetration term: at half of it (5 mm apart on the box) the Inspire palm's
+    # edge pressed 1-2 mm into the box between the samples
+    r = Adapter(h, [asset], [cs], device, AdaptConfig(iterations=300, seed=0)).run(8)
     cd = np.nanmax(r["contact_distance"], axis=1)
     ok = (cd < 0.002) & (r["penetration"] < 0.001) & (r["joint_violation"] <= 1e-6)
     assert ok.mean() >= 0.5, (cd, r["penetration"])

@@ -143,6 +143,20 @@ def test_the_readme_main_job_runs_at_its_defaults(tmp_path):
     assert all(x["status"] == "done" and x["shards_done"] == x["shards_total"] for x in st["stages"])
 
 
+def test_json_on_stdout_stays_clean_of_native_prints():
+    """Native code writing to descriptor 1 (MuJoCo Warp's kernels printf "solver iterations limit reached", which
+    once came before the main job's --json document) goes to stderr: stdout carries the command's JSON alone."""
+    code = ("import os, cordex_warp.hands as H\n"
+            "f = H.load_hand\n"
+            "H.load_hand = lambda *a, **k: (os.write(1, b'solver iterations limit reached\\n'), f(*a, **k))[1]\n"
+            "from cordex_warp.cli import main\n"
+            "main(['hands', 'show', 'shadow', '--json'])\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["dof"] == 22
+    assert "solver iterations limit reached" in r.stderr
+
+
 def test_console_script_entry_point():
     r = subprocess.run([sys.executable, "-m", "cordex_warp.cli", "hands", "show", "shadow", "--json"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

@@ -215,6 +215,48 @@ def test_annotations_lie_on_the_collision_capsules(hands, name):
     assert len(h.self_collision_pairs) > 0
 
 
+@pytest.mark.parametrize("name", ["shadow", "inspire"])
+def test_pads_face_the_way_their_links_flex(hands, name):
+    """A finger's contact candidates lie on the side its flexion moves them: from the open pose (fingers nearly
+    straight) the joint of each middle and distal link is a closing one and pushes that link's pads into what they
+    touch (the Shadow thumb's pads once faced the side its middle and distal joints flex, so closing them slid the
+    thumb along the surface). Oracle: NumPy FK, a finite step of each joint."""
+    h = hands[name]
+    rp, rq = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0, 0.0]])
+    lead = {j.name: (j.mimic or j.name) for j in h.joints}  # a mimic joint is flexed by its leader
+    q = h.clamp(h.open_pose[None])
+    p0, n0 = h.points_numpy(rp, rq, q, "contact")
+    for fi, finger in enumerate(h.fingers):
+        for seg in (0, 1):
+            sel = (h.contacts.finger == fi) & (h.contacts.segment == seg)
+            link = int(h.contacts.link[sel][0])
+            a = h.actuated.index(lead[h.links[link].joint])
+            assert h.close_direction[a] != 0 and h.squeeze_joints[a], (finger, h.links[link].name)
+            dq = np.zeros_like(q)
+            dq[0, a] = 1e-4 * np.sign(h.close_direction[a])
+            v = (h.points_numpy(rp, rq, q + dq, "contact")[0] - p0)[0, sel]
+            cos = (v * n0[0, sel]).sum(1) / np.linalg.norm(v, axis=1)
+            assert np.median(cos) > 0.5, (finger, h.links[link].name, np.round(cos, 2))
+
+
+def test_the_squeeze_holds_the_joint_that_swings_the_thumb_across_the_palm(hands):
+    """The Shadow's THJ3 closes the thumb into opposition, sideways to its pads: the verifier's squeeze opens and
+    closes every other closing joint and holds it at the grasp's value; the Inspire's closing joints all press."""
+    from cordex_warp.verify import VerifyConfig, closing_ends
+
+    sh = hands["shadow"]
+    assert [a for a, c, p in zip(sh.actuated, sh.close_direction, sh.squeeze_joints) if c and not p] == ["THJ3"]
+    assert np.array_equal(hands["inspire"].squeeze_joints, hands["inspire"].close_direction != 0)
+    q = sh.clamp((sh.lower + 0.7 * (sh.upper - sh.lower))[None])
+    open_end, step = closing_ends(sh, VerifyConfig(), np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]), q, np.zeros((1, 3)))
+    for name in ("THJ3", "THJ4", "FFJ3"):  # held
+        a = sh.actuated.index(name)
+        assert open_end[0, a] == q[0, a] and step[0, a] == 0
+    for name in ("THJ0", "THJ1", "FFJ0", "FFJ2"):  # opened towards the open pose, squeezed past the grasp
+        a = sh.actuated.index(name)
+        assert open_end[0, a] == sh.open_pose[a] and step[0, a] == q[0, a] - sh.open_pose[a] != 0
+
+
 @pytest.mark.parametrize("fmt", ["usd", "urdf", "mjcf"])
 @pytest.mark.parametrize("name", ["shadow", "inspire"])
 def test_export_reload_roundtrip(hands, exported, name, fmt, rng):

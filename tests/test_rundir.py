@@ -153,6 +153,28 @@ def test_bad_run_directories_are_refused_with_what_to_do(reference, tmp_path, de
     assert all(v["ran"] == 0 for v in s["stages"].values())
 
 
+def test_a_run_made_before_a_setting_existed_resumes_at_its_default(reference, tmp_path, device):
+    """A run directory written by an older cordex, before ``verify.multiccd`` and ``adapt.weights.sqz`` existed
+    (their keys gone from its records): resumed with nothing to do while they are at their defaults, refused
+    naming the setting when one is not."""
+    from cordex_warp.config import settings_hash
+
+    run = _copy(reference, tmp_path)
+    man = json.load(open(run / "run.json"))
+    for stage, path in (("verify", ("verify", "multiccd")), ("adapt", ("adapt", "weights", "sqz"))):
+        rec = man["stages"][stage]
+        d = rec["settings"]
+        for k in path[:-1]:
+            d = d[k]
+        del d[path[-1]]
+        rec["settings_hash"] = settings_hash(rec["settings"])
+    json.dump(man, open(run / "run.json", "w"))
+    s = json.loads(cordex("run", "--out", run, *ARGS, "--device", device, "--json").stdout)
+    assert all(v["ran"] == 0 for v in s["stages"].values())
+    _refused(run, device, "verify.multiccd", "--restart", extra=("--set", "verify.multiccd=true"))
+    _refused(run, device, "adapt.weights.sqz", "--restart", extra=("--set", "adapt.weights.sqz=5"))
+
+
 def test_not_a_run_directory(tmp_path, device):
     (tmp_path / "stuff").mkdir()
     (tmp_path / "stuff" / "notes.txt").write_text("mine")

@@ -23,7 +23,10 @@ from cordex_warp.transforms import quat_to_mat
 HALF = np.array([0.05, 0.0175, 0.0175])  # the bar: 10 x 3.5 x 3.5 cm, 500 kg/m^3
 # hand placements (object centre in the palm frame) and starting thumb rotation found to give
 # a wrapping grasp for each hand
-PLACEMENT = {"shadow": (np.array([-0.02, -0.03, 0.08]), None), "inspire": (np.array([0.02, -0.05, 0.12]), 1.3)}
+# per hand: the bar's centre in the palm frame, and the joints set before the fingers close on it (the thumb turned
+# or swung across the palm into opposition: those joints do not squeeze)
+PLACEMENT = {"shadow": (np.array([-0.02, -0.03, 0.08]), {"THJ3": 0.6}),
+             "inspire": (np.array([0.02, -0.05, 0.12]), {"thumb_yaw_joint": 1.3})}
 SHORT = dict(close_steps=60, push_steps=12)
 
 
@@ -56,13 +59,13 @@ def hand_box_clearance(h, rp, rq, q, links=None, centre=np.zeros(3), half=HALF):
 
 def closing_grasp(h):
     """(root_pos, root_quat, q): the hand closed on the bar from its placement."""
-    centre, thumb = PLACEMENT[h.name]
+    centre, placed = PLACEMENT[h.name]
     rp, rq = -centre, np.array([1.0, 0, 0, 0])
     q = h.open_pose.copy()
-    if thumb is not None:
-        q[h.actuated.index("thumb_yaw_joint")] = thumb
+    for name, value in placed.items():
+        q[h.actuated.index(name)] = value
     for a in range(h.dof):
-        if h.close_direction[a] == 0:
+        if not h.squeeze_joints[a]:
             continue
         links = {i for i in range(h.num_links) if h.link_joint[i] >= 0 and h.joint_src[h.link_joint[i]] == a}
         while True:

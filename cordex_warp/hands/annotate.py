@@ -27,13 +27,25 @@ def _ring_dir(angle_deg: float, palmar=np.array([0.0, -1.0, 0.0])) -> np.ndarray
 DISTAL_PAD = {"fractions": (0.25, 0.5, 0.75), "angles": (-50.0, -25.0, 0.0, 25.0, 50.0)}
 
 
+def _turn_to(palmar) -> np.ndarray:
+    """The rotation about the link's z axis that takes the default palmar direction (local -y) to ``palmar``
+    (a direction in the link's xy plane: where the link's flexion moves it)."""
+    p = np.asarray(palmar, dtype=np.float64)
+    if abs(p[2]) > 1e-9 or np.linalg.norm(p[:2]) < 1e-9:
+        raise ValueError(f"palmar direction {list(p)} must lie in the link's xy plane")
+    t = np.arctan2(p[0], -p[1])
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def capsule_contacts(
     link: int, radius: float, length: float, finger: int, segment: str,
-    fractions=(0.3, 0.6, 0.9), angles=(-35.0, 0.0, 35.0), pad_angles=(),
+    fractions=(0.3, 0.6, 0.9), angles=(-35.0, 0.0, 35.0), pad_angles=(), palmar=(0.0, -1.0, 0.0),
 ) -> PointSet:
     """Contact candidates on the palmar half of a capsule along +z from 0 to ``length``.
 
-    ``pad_angles`` (degrees from the tip axis towards the palm) add points on the end cap.
+    ``pad_angles`` (degrees from the tip axis towards the palm) add points on the end cap. ``palmar``:
+    the side the pad faces, in the link's xy plane (default local -y; the side the link's flexion moves it).
     """
     pos, nrm = [], []
     for f in fractions:
@@ -47,16 +59,18 @@ def capsule_contacts(
         pos.append(np.array([0.0, 0.0, length]) + radius * d)
         nrm.append(d)
     n = len(pos)
+    R = _turn_to(palmar)
     return PointSet(
-        np.full(n, link, np.int32), np.array(pos), np.array(nrm),
+        np.full(n, link, np.int32), np.array(pos) @ R.T, np.array(nrm) @ R.T,
         np.full(n, finger, np.int32), np.full(n, SEGMENTS.index(segment), np.int32), np.zeros(n),
     )
 
 
-def fingertip_pad(link: int, radius: float, length: float, finger: int, angle_deg: float = 50.0) -> PointSet:
-    """The fingertip frame origin: a point on the distal cap, ``angle_deg`` from the tip axis."""
+def fingertip_pad(link: int, radius: float, length: float, finger: int, angle_deg: float = 50.0,
+                  palmar=(0.0, -1.0, 0.0)) -> PointSet:
+    """The fingertip frame origin: a point on the distal cap, ``angle_deg`` from the tip axis towards ``palmar``."""
     t = np.deg2rad(angle_deg)
-    d = np.array([0.0, -np.sin(t), np.cos(t)])
+    d = _turn_to(palmar) @ np.array([0.0, -np.sin(t), np.cos(t)])
     return PointSet(
         np.array([link], np.int32), (np.array([0.0, 0.0, length]) + radius * d)[None], d[None],
         np.array([finger], np.int32), np.array([SEGMENTS.index("distal")], np.int32), np.zeros(1),

@@ -63,15 +63,16 @@ class HandBuilder:
         self.links[link].mass = float(max(vol * _DENSITY, 0.005))
         self.spheres.append(capsule_spheres(link, radius, length))
 
-    def finger(self, finger: str, middle, distal, tip_length: float, tip_radius: float):
-        """Annotate a finger: ``middle``/``distal`` are (link, radius, axis length)."""
+    def finger(self, finger: str, middle, distal, tip_length: float, tip_radius: float, palmar=(0.0, -1.0, 0.0)):
+        """Annotate a finger: ``middle``/``distal`` are (link, radius, axis length); ``palmar`` the side its
+        pad faces in those links' frames (the side their flexion moves them)."""
         fi = len(self.fingers)
         self.fingers.append(finger)
         ml, mr, mlen = middle
         dl, dr, dlen = distal
-        self.contacts.append(capsule_contacts(ml, mr, mlen, fi, "middle"))
-        self.contacts.append(capsule_contacts(dl, dr, dlen, fi, "distal", pad_angles=(30.0, 60.0), **DISTAL_PAD))
-        self.tips[finger] = fingertip_pad(dl, tip_radius, tip_length - tip_radius, fi)
+        self.contacts.append(capsule_contacts(ml, mr, mlen, fi, "middle", palmar=palmar))
+        self.contacts.append(capsule_contacts(dl, dr, dlen, fi, "distal", pad_angles=(30.0, 60.0), palmar=palmar, **DISTAL_PAD))
+        self.tips[finger] = fingertip_pad(dl, tip_radius, tip_length - tip_radius, fi, palmar=palmar)
 
     def build(self, description: str) -> HandModel:
         order = [f for f in FINGERS if f in self.fingers]
@@ -126,6 +127,8 @@ def shadow() -> HandModel:
     q_base = axis_angle_quat([0, 1, 0], 0.785398)
     th_lens, th_r = (0.038, 0.032, 0.0275), (0.012, 0.010, 0.009)
     b.link("thbase", "palm", "THJ4", (0.034, -0.009, 0.029), q_base, axis=(0, 0, -1), limits=(-1.047, 1.047), open_q=0.6)
+    # THJ3 closes the thumb across the palm (into opposition), sideways to its pad: the verifier's squeeze holds it
+    # (HandModel.squeeze_joints)
     tp = b.link("thproximal", "thbase", "THJ3", axis=(1, 0, 0), limits=(0.0, 1.222), open_q=0.3, close=1.0)
     b.link("thhub", "thproximal", "THJ2", (0, 0, th_lens[0]), axis=(1, 0, 0), limits=(-0.209, 0.209))
     tm = b.link("thmiddle", "thhub", "THJ1", axis=(0, 1, 0), limits=(-0.524, 0.524), close=-0.5)
@@ -133,7 +136,8 @@ def shadow() -> HandModel:
     b.capsule(tp, th_r[0], th_lens[0])
     b.capsule(tm, th_r[1], th_lens[1])
     b.capsule(td, th_r[2], th_lens[2] - th_r[2])
-    b.finger("thumb", (tm, th_r[1], th_lens[1]), (td, th_r[2], th_lens[2] - th_r[2]), th_lens[2], th_r[2])
+    # its middle and distal joints turn about the links' y axis and flex them towards their -x: the pad faces -x
+    b.finger("thumb", (tm, th_r[1], th_lens[1]), (td, th_r[2], th_lens[2] - th_r[2]), th_lens[2], th_r[2], palmar=(-1.0, 0.0, 0.0))
     b.aux.append(capsule_contacts(tp, th_r[0], th_lens[0], -1, "middle", fractions=(0.5,), angles=(0.0,)))
     # palm: auxiliary contacts on the palmar face, keypoint spheres inside the palm
     b.aux.append(face_grid(0, (0.0, -palm_half[1], 0.05), (0.03, 0, 0), (0, 0, 0.03), (0, -1, 0), 3, 3))

@@ -206,6 +206,32 @@ class HandModel:
         starts = np.cumsum([0] + [len(s) for s in sets])
         self.point_slices = {k: slice(int(starts[i]), int(starts[i + 1])) for i, k in enumerate(POINT_KINDS)}
         self.self_collision_pairs = self._self_collision_pairs()
+        self.squeeze_joints = self._squeeze_joints()
+
+    def _squeeze_joints(self) -> np.ndarray:
+        """(dof,) bool: the closing joints that press the pads they move. From the open pose, a small closing step
+        of each closing joint moves the contact candidates of some links; it presses if on every such link the
+        median cosine between the candidates' motion and their outward normals exceeds 0.5 (their pads go into
+        what they touch). A closing joint that swings a finger sideways to its pads (the Shadow's THJ3, which
+        brings the thumb across the palm) shapes the hand but does not squeeze: the verifier's closing holds it.
+        A closing joint that moves no candidate counts as pressing."""
+        out = self.close_direction != 0
+        if not len(self.contacts) or not out.any():
+            return out
+        rp, rq = np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0, 0.0]])
+        q = np.clip(self.open_pose, self.lower, self.upper)[None]
+        x0, n0 = (x[0] for x in self.points_numpy(rp, rq, q, "contact"))
+        for a in np.nonzero(out)[0]:
+            dq = np.zeros_like(q)
+            dq[0, a] = 1e-4 * np.sign(self.close_direction[a])
+            v = self.points_numpy(rp, rq, q + dq, "contact")[0][0] - x0
+            moved = np.linalg.norm(v, axis=1) > 1e-9
+            for link in np.unique(self.contacts.link[moved]):
+                k = moved & (self.contacts.link == link)
+                cos = (v[k] * n0[k]).sum(1) / np.linalg.norm(v[k], axis=1)
+                if np.median(cos) <= 0.5:
+                    out[a] = False
+        return out
 
     def _self_collision_pairs(self) -> np.ndarray:
         """Pairs of keypoint spheres (indices into ``spheres``) that may collide.
@@ -406,6 +432,8 @@ class HandModel:
             "geoms": {k: sum(1 for g in self.geoms if g.kind == k) for k in ("capsule", "box", "sphere")},
             "open_pose": self.open_pose.round(6).tolist(),
             "close_direction": self.close_direction.round(6).tolist(),
+            # the closing joints the verifier's squeeze holds (they swing a finger sideways to its pads)
+            "squeeze_held": [n for n, c, p in zip(self.actuated, self.close_direction, self.squeeze_joints) if c and not p],
             "mimic_couplings": sum(1 for j in jmap.values() if j.mimic is not None),
         }
 
