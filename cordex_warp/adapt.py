@@ -77,8 +77,9 @@ class AdaptConfig:
     select_contact: float = setting(0.002, min=0, cli=False, help="metres: with oversample, a finger with a target touches within this")
     select_penetration: float = setting(0.001, min=0, cli=False, help="metres: with oversample, interpenetration below this passes")
     pregrasp_fraction: float = setting(0.25, min=0, max=1, cli=False,
-                                       help="the pre-grasp (the pre term, the selection's check): the closing joints opened "
-                                            "this far towards the open pose (the verifier's start, verify.open_fraction)")
+                                       help="the pre-grasp (the pre term, the selection's check): the closing joints that "
+                                            "squeeze (the verifier's) opened this far towards the open pose (the verifier's "
+                                            "start, verify.open_fraction)")
     select_open_penetration: float | None = setting(0.001, min=0, cli=False,
                                                     help="metres: with oversample, the pre-grasp's interpenetration must stay "
                                                          "below this (none: not checked)")

@@ -75,9 +75,9 @@ def _native_stdout_to_stderr():
             return
         sys.stdout.flush()
         keep = os.dup(1)
-    except (AttributeError, OSError, ValueError):
+        os.dup2(2, 1)
+    except (AttributeError, OSError, ValueError):  # no descriptor, or stderr closed: leave stdout as it is
         return
-    os.dup2(2, 1)
     sys.stdout = os.fdopen(keep, "w", buffering=1, encoding=sys.stdout.encoding or "utf-8", errors="replace", closefd=True)
 
 
@@ -353,6 +353,8 @@ def hands_show(name, annotations, as_json):
     p = s["points"]
     lines.append(f"  points: {p['contact_candidates']} contact candidates, {p['aux']} auxiliary, "
                  f"{p['self_penetration_spheres']} self-penetration spheres ({p['self_collision_pairs']} pairs)")
+    if s["squeeze_held"]:
+        lines.append("  closing joints the verifier's squeeze holds (they move the pads sideways): " + ", ".join(s["squeeze_held"]))
     _emit(as_json, s, "\n".join(lines))
 
 

@@ -159,9 +159,9 @@ class VerifyConfig:
     close_steps: int = setting(100, min=1, help="steps to close the hand")
     push_steps: int = setting(100, min=1, help="steps per push direction")
     closing: Closing = setting(Closing.OPEN_POSE, choices=Closing, cli=False,
-                               help="which joints open and close, and how far: open_pose (the closing joints, from the hand's "
-                                    "open pose) or toward_object (every joint towards the object's centre, to its limits: "
-                                    "D(R,O)'s controller)")
+                               help="which joints open and close, and how far: open_pose (the closing joints that "
+                                    "press their pads, from the hand's open pose) or toward_object (every joint towards "
+                                    "the object's centre, to its limits: D(R,O)'s controller)")
     open_fraction: float = setting(0.25, min=0, max=1, cli=False, help="start this far from the grasp towards the open pose "
                                    "(toward_object: towards each joint's opening limit)")
     # D(R,O) opens every closing joint by open_fraction; a finger whose back then enters the object

@@ -188,8 +188,10 @@ def test_optimiser_lowers_energy_keeps_limits_and_is_deterministic(hands, name, 
     cfg = AdaptConfig(num_samples=256, iterations=60, seed=11)
     r1 = Adapter(h, [box_asset()], [pinch_contacts()], device, cfg).run(4)
     r2 = Adapter(h, [box_asset()], [pinch_contacts()], device, AdaptConfig(num_samples=256, iterations=60, seed=11)).run(4)
-    # every grasp's energy falls by a quarter in 60 iterations (the Shadow's pinch with its thumb's pad, not its
-    # side, keeps the palm and the free fingers farther from the box: its stab and aux terms cannot fall as far)
+    # the energy halves in 60 iterations; the Shadow's, every grasp's by a quarter (its pinch with the thumb's pad,
+    # not its side, keeps the palm and the free fingers farther from the box: its stab and aux cannot fall as far)
+    if name == "inspire":
+        assert np.median(r1["energy"]) < 0.5 * np.median(r1["energy_initial"]), (r1["energy"], r1["energy_initial"])
     assert np.all(r1["energy"] < 0.75 * r1["energy_initial"]), (r1["energy"], r1["energy_initial"])
     assert np.all(r1["q"] >= h.lower - 1e-6) and np.all(r1["q"] <= h.upper + 1e-6)
     assert_same_optimisation(r1, r2, on_cpu)

@@ -1,7 +1,8 @@
 """Annotated point sets derived from collision capsules.
 
 A finger link whose collision shape is a capsule along its local +z axis, starting at the joint,
-gets contact candidates on its palmar side (local -y), a fingertip pad near the end of the distal
+gets contact candidates on its palmar side (local -y by default; ``palmar`` names another side in the link's
+xy plane, the one its flexion moves it towards), a fingertip pad near the end of the distal
 link and self-penetration spheres along its axis. The built-in hands use these helpers, and so
 does the annotation file of an imported hand when it asks for automatic points.
 """

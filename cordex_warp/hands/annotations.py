@@ -8,7 +8,8 @@ is optional::
       "name": "my_hand",
       "palmar": [0, -1, 0],              # palm-facing direction in the finger link frames
       "fingers": {                       # finger name -> its middle and distal links and tip
-        "thumb": {"middle": "th_mid", "distal": "th_dist", "tip": [0, 0, 0.03], "radius": 0.009},
+        "thumb": {"middle": "th_mid", "distal": "th_dist", "tip": [0, 0, 0.03], "radius": 0.009,
+                  "palmar": [-1, 0, 0]},  # this finger's pad side, where its links' flexion moves them
         "index": {"middle": "if_mid", "distal": "if_dist", "tip": [0, 0, 0.028]}
       },
       "actuated": ["th_j0", ...],        # default: every joint that is not a mimic joint
@@ -23,6 +24,8 @@ Finger names are ``thumb, index, middle, ring, little`` (any subset). ``tip`` is
 pad in the distal link's frame. With ``"contacts": "auto"`` candidates are laid on the palmar
 side of each middle link (from its origin to the distal link's origin) and distal link (from
 its origin to the tip), at the radius of the link's collision shape (or ``radius``, default 8 mm).
+The verifier squeezes only the closing joints that press those pads (``HandModel.squeeze_joints``):
+a wrong ``palmar`` leaves that finger's joints held, which ``cordex hands show`` reports.
 """
 
 from __future__ import annotations

@@ -211,10 +211,11 @@ class HandModel:
     def _squeeze_joints(self) -> np.ndarray:
         """(dof,) bool: the closing joints that press the pads they move. From the open pose, a small closing step
         of each closing joint moves the contact candidates of some links; it presses if on every such link the
-        median cosine between the candidates' motion and their outward normals exceeds 0.5 (their pads go into
-        what they touch). A closing joint that swings a finger sideways to its pads (the Shadow's THJ3, which
-        brings the thumb across the palm) shapes the hand but does not squeeze: the verifier's closing holds it.
-        A closing joint that moves no candidate counts as pressing."""
+        median cosine between the candidates' motion and their outward normals exceeds 0.25 (their pads go into
+        what they touch: the built-in hands' flexions measure 0.59-0.90). A closing joint that swings a finger
+        sideways to its pads (the Shadow's THJ3, 0.00, which brings the thumb across the palm) shapes the hand
+        but does not squeeze: the verifier's closing holds it. A closing joint that moves no candidate counts as
+        pressing."""
         out = self.close_direction != 0
         if not len(self.contacts) or not out.any():
             return out
@@ -229,7 +230,7 @@ class HandModel:
             for link in np.unique(self.contacts.link[moved]):
                 k = moved & (self.contacts.link == link)
                 cos = (v[k] * n0[k]).sum(1) / np.linalg.norm(v[k], axis=1)
-                if np.median(cos) <= 0.5:
+                if np.median(cos) <= 0.25:
                     out[a] = False
         return out
 
