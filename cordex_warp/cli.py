@@ -808,7 +808,7 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
     """
     import signal
 
-    from .viewer import build_view
+    from .viewer import build_view, end_live
 
     if html:
         check_output(html, "file", (".html", ".htm"), inputs=(target, grasps, contacts, results, recording))
@@ -820,7 +820,8 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
     def stop(*_):
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, stop)  # the server ends with us (atexit) on SIGTERM too, not only Ctrl-C
+    signal.signal(signal.SIGTERM, stop)  # the server ends with us on SIGTERM too, not only Ctrl-C
+    vis = None
     try:
         with _quiet_stdout():  # meshcat prints its own URL line
             vis, url = view.show_live(host, port)
@@ -830,6 +831,8 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
             time.sleep(1)
     except KeyboardInterrupt:
         pass
+    finally:
+        end_live(vis)
 
 
 # ----------------------------------------------------------------------------------- crosscheck
