@@ -820,7 +820,10 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
     def stop(*_):
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, stop)  # the server ends with us on SIGTERM too, not only Ctrl-C
+    # Ctrl-C (SIGINT) and SIGTERM end it, also where SIGINT came ignored (a background job of a shell without job
+    # control starts so, and Python then leaves it ignored)
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
     vis = None
     try:
         with _quiet_stdout():  # meshcat prints its own URL line
