@@ -808,7 +808,7 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
     """
     import signal
 
-    from .viewer import build_view, end_live
+    from .viewer import build_view
 
     if html:
         check_output(html, "file", (".html", ".htm"), inputs=(target, grasps, contacts, results, recording))
@@ -823,8 +823,7 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
     # Ctrl-C (SIGINT) and SIGTERM end it, also where SIGINT came ignored (a background job of a shell without job
     # control starts so, and Python then leaves it ignored)
     signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    vis = None
+    signal.signal(signal.SIGINT, stop)  # the servers end with us at exit (atexit)
     try:
         with _quiet_stdout():  # meshcat prints its own URL line
             vis, url = view.show_live(host, port)
@@ -834,8 +833,6 @@ def view_cmd(target, grasps, contacts, results, recording, indices, hand, html, 
             time.sleep(1)
     except KeyboardInterrupt:
         pass
-    finally:
-        end_live(vis)
 
 
 # ----------------------------------------------------------------------------------- crosscheck

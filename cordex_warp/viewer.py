@@ -455,23 +455,6 @@ def _visualizer_at(host, port):
     raise CordexError(f"--host {host}", "the meshcat server did not start")
 
 
-def end_live(vis=None):
-    """End what :meth:`View.show_live` started: the visualizer's socket closed at once (an open one can keep
-    pyzmq's context, and so the interpreter's exit, waiting) and the meshcat servers killed and reaped."""
-    if vis is not None:
-        try:
-            vis.window.zmq_socket.close(linger=0)
-        except Exception:  # noqa: BLE001 - already closed, or a visualizer without a socket
-            pass
-    while _SERVERS:
-        proc = _SERVERS.pop()
-        proc.kill()
-        try:
-            proc.wait(timeout=5)
-        except Exception:  # noqa: BLE001 - the atexit kill remains
-            pass
-
-
 # ----------------------------------------------------------------------------------- loading
 def _layer_kind(path: str):
     """(layer, cordex:kind of its default prim) read from the file's own layer, without composing
