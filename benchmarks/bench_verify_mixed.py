@@ -70,13 +70,14 @@ FLOAT_KEYS = ("displacement", "rotation", "penetration", "finger_distance", "avo
 
 
 def make_run(folder: str, args, device) -> str:
-    """The main job's stages up to adapt in ``folder`` (no verify, scenes, render)."""
+    """The main job's stages up to adapt in ``folder`` (no verify, scenes, render: nothing that needs meshcat)."""
     from cordex_warp.adapt import AdaptConfig
     from cordex_warp.objects import ObjectsConfig
     from cordex_warp.pipeline import RunConfig, RunSettings, run_pipeline
 
     cats = {"categories": tuple(args.categories.split(","))} if args.categories else {}
-    s = RunSettings(run=RunConfig(hands=tuple(args.hands.split(",")), check_newton=False, verify=False, render=False),
+    s = RunSettings(run=RunConfig(hands=tuple(args.hands.split(",")), check_newton=False, verify=False, scenes=False,
+                                  render=False),
                     objects=ObjectsConfig(count=args.count, **cats),
                     adapt=AdaptConfig(num=args.grasps, allow_missing=True, **({"iterations": args.adapt_iterations}
                                                                               if args.adapt_iterations is not None else {})))

@@ -54,6 +54,7 @@ class RunConfig:
     check_newton: bool = setting(True, option="--newton", help="load every written USD file in Newton as a check")
     adapt: bool = setting(True, help="adapt grasps (and what follows: verify, scenes)")
     verify: bool = setting(True, help="verify the adapted grasps in Newton")
+    scenes: bool = setting(True, help="write each object's best grasp as a USD scene and a viewer page per hand")
     render: bool = setting(True, help="render RGB-D views of every object")
 
     def __post_init__(self):
@@ -266,7 +267,8 @@ def _enabled(s: RunSettings) -> list[str]:
         on.append("adapt")
         if s.run.verify:
             on.append("verify")
-        on.append("scenes")
+        if s.run.scenes:
+            on.append("scenes")
     if s.run.render:
         on.append("render")
     return on

@@ -289,3 +289,18 @@ def test_verify_stage_batches_span_objects(reference):
     for oid in man["objects"]:
         res = VerifyResults.load(str(reference / "verify" / "inspire" / f"{oid}.npz"))
         assert [o["id"] for o in res.meta["objects"]] == [oid] and len(res) == 2
+
+
+def test_a_run_without_scenes_writes_none_and_needs_no_viewer(tmp_path, device):
+    """``--no-scenes`` (headless machines, benchmarks): the run verifies its grasps and writes no scene or viewer
+    page; run again without it, it writes them from the kept verdicts and redoes nothing else."""
+    args = [a for a in ARGS if a not in ("hammer", "syringe")]
+    args = [a for i, a in enumerate(args) if not (a == "--category" and args[i + 1].startswith("--"))]
+    assert args.count("--category") == 1
+    run = tmp_path / "run"
+    s = json.loads(cordex("run", "--out", run, *args, "--no-scenes", "--no-render", "--device", device, "--json").stdout)
+    assert "scenes" not in s["stages"] and not (run / "scenes").exists()
+    assert [(a["hand"], a["verify"]["grasps"], "view" in a) for a in s["adapt"]] == [("inspire", 2, False)]
+    s = json.loads(cordex("run", "--out", run, *args, "--no-render", "--device", device, "--json").stdout)
+    assert {k for k, v in s["stages"].items() if v["ran"]} == {"scenes"}
+    assert (run / "scenes" / "inspire").is_dir() and "view" in s["adapt"][0]
