@@ -177,7 +177,8 @@ def compare(root: str, sets_a, sets_b, on_cpu: bool) -> dict:
 
 def fill_rates(run: str, hand_name: str, sets, fill: int, k: int, cfg, device) -> dict:
     """Full batches of ``fill`` worlds: one per object of the first ``k`` (its grasps tiled to ``fill``
-    worlds), against one batch of those objects' grasps together (tiled likewise). Simulation
+    worlds), against one batch of those objects' grasps together (tiled likewise, each object's worlds
+    consecutive as in the verify job's batches). Simulation
     seconds (the second run of each model: the first captures the graph on a GPU) and build seconds."""
     import warp as wp
 
@@ -196,7 +197,9 @@ def fill_rates(run: str, hand_name: str, sets, fill: int, k: int, cfg, device) -
         grasps.append(GraspSet.load(os.path.join(run, s["grasps"])).within_limits(hand, s["grasps"], clamp=True).arrays)
 
     def batch(rows):
-        tiled = [rows[j % len(rows)] for j in range(fill)]
+        # each object's worlds side by side, as the verify job packs objects whole into a batch (interleaved,
+        # Newton's builder replicates run by run: 1024 runs of 4 cost 8.4 s more at 4096 worlds on the CPU)
+        tiled = sorted((rows[j % len(rows)] for j in range(fill)), key=lambda r: r[0])
         used = list(dict.fromkeys(o for o, _ in tiled))
         rp, rq, q = (np.stack([grasps[o][key][i] for o, i in tiled]) for key in ("root_pos", "root_quat", "q"))
         t = time.perf_counter()
