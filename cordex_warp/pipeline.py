@@ -118,12 +118,15 @@ def _hand_shard(ctx, shard, settings) -> dict:
 def _check_shard(ctx, shard, settings) -> dict:
     import newton
 
+    from .warp_setup import init_warp
+
     kind, rel = shard.args["kind"], shard.args["file"]
     path = ctx.path(rel)
+    device = init_warp(ctx.device)  # the run's device: on a GPU machine the CPU's kernels need not be compiled for this
     b = newton.ModelBuilder()
     try:
         b.add_usd(path, floating=False if kind == "hand" else None)
-        m = b.finalize(device="cpu")
+        m = b.finalize(device=device)
     except Exception as e:  # Newton's loaders raise many types
         raise CordexError(path, f"Newton could not load this {kind}: {str(e).splitlines()[0][:200]}") from None
     if m.body_count == 0 or m.shape_count == 0:
