@@ -216,7 +216,8 @@ def _object_jobs(run: RunDir, s: RunSettings, device) -> dict:
     jobs = {}
     files = [("hand", f"hands/{h}.usda") for h in hands] + [("object", reg[i]["path"]) for i in ids]
     jobs["check"] = StageJob(name="check", settings={}, unit="files", fn=_check_shard, shards=tuple(
-        Shard(key=rel, args={"kind": kind, "file": rel}, inputs=(rel,)) for kind, rel in files))
+        Shard(key=rel, args={"kind": kind, "file": rel}, inputs=(rel,), gpu=1 / 16)  # a small share: many load at once
+        for kind, rel in files))
     jobs["split"] = StageJob(name="split", settings={"split": to_dict(s.split)}, defaults={"split": to_dict(SplitConfig())},
                              unit="objects", fn=_split_shard, shards=(
         Shard(key="split", args={"objects": [[i, reg[i]["category"]] for i in ids], "output": "split.json"},

@@ -298,7 +298,12 @@ def test_a_run_without_scenes_writes_none_and_needs_no_viewer(tmp_path, device):
     args = [a for i, a in enumerate(args) if not (a == "--category" and args[i + 1].startswith("--"))]
     assert args.count("--category") == 1
     run = tmp_path / "run"
-    s = json.loads(cordex("run", "--out", run, *args, "--no-scenes", "--no-render", "--device", device, "--json").stdout)
+    no_meshcat = ("import runpy, sys; sys.modules['meshcat'] = None; sys.argv = ['cordex', *sys.argv[1:]]; "
+                  "runpy.run_module('cordex_warp.cli', run_name='__main__')")  # an import of meshcat fails
+    r = subprocess.run([sys.executable, "-c", no_meshcat, "run", "--out", str(run), *args, "--no-scenes", "--no-render",
+                        "--device", device, "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads(r.stdout)
     assert "scenes" not in s["stages"] and not (run / "scenes").exists()
     assert [(a["hand"], a["verify"]["grasps"], "view" in a) for a in s["adapt"]] == [("inspire", 2, False)]
     s = json.loads(cordex("run", "--out", run, *args, "--no-render", "--device", device, "--json").stdout)
