@@ -363,12 +363,13 @@ def test_closing_never_leaves_a_grasp_deeper_in_the_object(hands, device, on_cpu
     cfg = lambda gap: AdaptConfig(num_samples=1024, iterations=300, seed=0, close_gap=gap, oversample=1)  # noqa: E731
     before = Adapter(hands["inspire"], [a], [from_regions(a)], device, cfg(None)).run(8)
     after = Adapter(hands["inspire"], [a], [from_regions(a)], device, cfg(AdaptConfig.close_gap)).run(8)
-    same = np.abs(after["root_pos"] - before["root_pos"]).max(axis=1) <= 1.0e-4  # the same optimisation
+    drift = np.abs(after["root_pos"] - before["root_pos"]).max(axis=1)
+    same = drift <= 1.0e-4  # the same optimisation
     # bit for bit on the CPU; on a GPU the atomic sums' round-off, grown over 300 iterations, can take a grasp
     # elsewhere (one of 8 moved 1 mm on an H200): compare the closing on the grasps whose optimisation agreed
     if on_cpu:
         assert_same_optimisation(before, after, on_cpu, keys=("root_pos",))
-    assert same.sum() >= 6, np.abs(after["root_pos"] - before["root_pos"]).max(axis=1)
+    assert same.sum() >= 6, drift
     assert (after["penetration"][same] <= before["penetration"][same] + 1.0e-3).all(), (before["penetration"], after["penetration"])
 
 

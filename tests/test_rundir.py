@@ -14,15 +14,19 @@ from cordex_warp.errors import CordexError
 
 # a small run: three objects, one hand, short optimisation and verification, many small shards (verify: batches of
 # 4 grasps, so two objects of two grasps in the first, the third in the second)
-ARGS = ["--count", "1", "--category", "drill", "--category", "hammer", "--category", "syringe", "--hand", "inspire",
-        "--grasps", "2", "--iterations", "10", "--views", "4", "--no-newton",
-        "--set", "adapt.objects_per_shard=1", "--set", "adapt.num_samples=256", "--set", "verify.close_steps=10",
-        "--set", "verify.push_steps=10", "--set", "verify.batch=4", "--set", "render.width=48", "--set", "render.height=32",
-        "--set", "render.points=64", "--set", "render.shard_size=1"]
+SETTINGS = ["--count", "1", "--hand", "inspire", "--grasps", "2", "--iterations", "10", "--views", "4", "--no-newton",
+            "--set", "adapt.objects_per_shard=1", "--set", "adapt.num_samples=256", "--set", "verify.close_steps=10",
+            "--set", "verify.push_steps=10", "--set", "verify.batch=4", "--set", "render.width=48",
+            "--set", "render.height=32", "--set", "render.points=64", "--set", "render.shard_size=1"]
+ARGS = ["--category", "drill", "--category", "hammer", "--category", "syringe", *SETTINGS]
 
 
-def cordex(*args, check=True, **kw):
-    r = subprocess.run([sys.executable, "-m", "cordex_warp.cli", *map(str, args)], capture_output=True, text=True, **kw)
+def cordex(*args, check=True, without=(), **kw):
+    """``cordex ARGS`` in a fresh process; ``without``: modules whose import fails there (made unimportable first)."""
+    head = ["-m", "cordex_warp.cli"] if not without else \
+        ["-c", f"import runpy, sys; sys.modules.update(dict.fromkeys({list(without)!r})); sys.argv[0] = 'cordex'; "
+               "runpy.run_module('cordex_warp.cli', run_name='__main__')"]
+    r = subprocess.run([sys.executable, *head, *map(str, args)], capture_output=True, text=True, **kw)
     if check:
         assert r.returncode == 0, r.stderr[-3000:]
     return r
@@ -294,16 +298,10 @@ def test_verify_stage_batches_span_objects(reference):
 def test_a_run_without_scenes_writes_none_and_needs_no_viewer(tmp_path, device):
     """``--no-scenes`` (headless machines, benchmarks): the run verifies its grasps and writes no scene or viewer
     page; run again without it, it writes them from the kept verdicts and redoes nothing else."""
-    args = [a for a in ARGS if a not in ("hammer", "syringe")]
-    args = [a for i, a in enumerate(args) if not (a == "--category" and args[i + 1].startswith("--"))]
-    assert args.count("--category") == 1
+    args = ["--category", "drill", *SETTINGS]
     run = tmp_path / "run"
-    no_meshcat = ("import runpy, sys; sys.modules['meshcat'] = None; sys.argv = ['cordex', *sys.argv[1:]]; "
-                  "runpy.run_module('cordex_warp.cli', run_name='__main__')")  # an import of meshcat fails
-    r = subprocess.run([sys.executable, "-c", no_meshcat, "run", "--out", str(run), *args, "--no-scenes", "--no-render",
-                        "--device", device, "--json"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-3000:]
-    s = json.loads(r.stdout)
+    s = json.loads(cordex("run", "--out", run, *args, "--no-scenes", "--no-render", "--device", device, "--json",
+                          without=("meshcat",)).stdout)
     assert "scenes" not in s["stages"] and not (run / "scenes").exists()
     assert [(a["hand"], a["verify"]["grasps"], "view" in a) for a in s["adapt"]] == [("inspire", 2, False)]
     s = json.loads(cordex("run", "--out", run, *args, "--no-render", "--device", device, "--json").stdout)
