@@ -6,7 +6,10 @@
 For each hand: energy + gradient of 4096 grasps on a generated drill sampled with 2048 surface
 points, Warp (one CUDA graph: FK, six terms, backward) against the plain torch reference
 (:mod:`cordex_warp.adapt_reference`, float32, chunked over grasps) on the same device; their
-values are compared on a subset in float64; then end-to-end adaptation throughput at a realistic
+values are compared on a subset in float64. That energy + gradient is a first evaluation: every keypoint
+sphere's inside test queries the mesh, where in the optimiser's loop only the few spheres whose last
+query no longer decides do (``ms/it``, one whole iteration of the loop, is the cost there); then
+end-to-end adaptation throughput at a realistic
 iteration count: grasps returned per second with the default AdaptConfig (oversample 2: twice as
 many optimised, those touching without interpenetrating kept first; ``--oversample 1`` to time
 the optimisation alone) and the fraction of them that pass the issue's bar ("ok").
@@ -39,7 +42,7 @@ def bench_hand(hand_name, args, device):
     from cordex_warp.adapt_reference import TorchEnergy
     from cordex_warp.contacts import from_regions
     from cordex_warp.hands import load_hand
-    from cordex_warp.kernels.losses import energy_and_gradient, energy_data
+    from cordex_warp.kernels.losses import energy_and_gradient, energy_data, forget_anchors
     from cordex_warp.objects import generate_object
 
     hand = load_hand(hand_name)
@@ -57,6 +60,7 @@ def bench_hand(hand_name, args, device):
     tape = wp.Tape()
 
     def warp_eval():
+        forget_anchors(d)  # every keypoint sphere queried, as in a first evaluation (the optimiser's loop queries few)
         energy_and_gradient(m, d, tape, ones)
 
     warp_eval()

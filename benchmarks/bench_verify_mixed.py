@@ -3,6 +3,7 @@
     python benchmarks/bench_verify_mixed.py --run cordex_out                  # the grasps of a finished `cordex run`, on the CPU
     python benchmarks/bench_verify_mixed.py --run cordex_out --baseline-commit c816d0c   # and the verify code of that commit
     python benchmarks/bench_verify_mixed.py --device cuda:0 --fill 4096       # makes the main job's grasps first; GPU batches
+    python benchmarks/bench_verify_mixed.py --device cuda:0 --count 1 --fill 4096 --fill-objects 9 --fill-only   # full batches only
     python benchmarks/bench_verify_mixed.py --count 1 --categories drill,hammer --hands inspire --close-steps 10 --push-steps 5  # smoke
 
 What is timed: the Verify stage's shard function (``verify_shard``: read the grasp sets and objects,
@@ -241,6 +242,7 @@ def main():
     ap.add_argument("--baseline-commit", default=None, help="also time the per-object layout with this commit's verify code")
     ap.add_argument("--fill", type=int, default=0, help="also time full batches of this many worlds: one object each vs mixed")
     ap.add_argument("--fill-objects", type=int, default=4, help="objects of the --fill comparison")
+    ap.add_argument("--fill-only", action="store_true", help="with --fill: only the full batches (not the main job's layouts)")
     ap.add_argument("--out", default=None, help="write the numbers as JSON here")
     args = ap.parse_args()
 
@@ -270,6 +272,11 @@ def main():
                         base.VerifyConfig(close_steps=2, push_steps=1), device)
         for h in hands:
             per = hand_sets(run, h, "per_object")
+            if args.fill_only:
+                fills[h] = fill_rates(run, h, per, args.fill, args.fill_objects, cfg, device)
+                print(f"  {h:8s} fill: {fills[h]['ratio']:.2f} (simulation), {fills[h]['ratio_with_build']:.2f} (with the build)",
+                      flush=True)
+                continue
             mix = hand_sets(run, h, "mixed")
             n = max(len(s["indices"]) for s in per)
             layouts = [("per-object", verify_shard, verify_shards(per, n, key_prefix=f"{h}/", hand=h, hand_usd=f"hands/{h}.usda"), cfg),
@@ -293,11 +300,12 @@ def main():
     commit = git_commit()
     print(f"\ndevice {getattr(dev, 'name', str(device))} ({device}), mixed batch {batch}, protocol {cfg.close_steps} + "
           f"{len(cfg.directions)} x {cfg.push_steps} steps x {cfg.substeps} substeps, commit {commit}")
-    print(f"{'hand':8s} {'layout':11s} {'shards':>6s} {'batches':>7s} {'grasps':>6s} {'build s':>8s} {'sim s':>8s} {'total s':>8s} "
-          f"{'grasps/s':>9s} {'vs per-object':>13s}")
+    if rows:
+        print(f"{'hand':8s} {'layout':11s} {'shards':>6s} {'batches':>7s} {'grasps':>6s} {'build s':>8s} {'sim s':>8s} {'total s':>8s} "
+              f"{'grasps/s':>9s} {'vs per-object':>13s}")
     modes = list(dict.fromkeys(r["mode"] for r in rows))
     totals = []
-    for h in hands + ["all"]:
+    for h in (hands + ["all"]) if rows else []:
         mine = [r for r in rows if r["hand"] == h] if h != "all" else None
         if h == "all":
             mine = [{"hand": "all", "mode": m, **{k: sum(r[k] for r in rows if r["mode"] == m)
@@ -312,12 +320,14 @@ def main():
             print(f"{h:8s} {r['mode']:11s} {r['shards']:6d} {r['batches']:7d} {r['grasps']:6d} {build} {r['simulate_s']:8.1f} "
                   f"{r['seconds']:8.1f} {r['grasps_per_s']:9.2f} {r['grasps_per_s'] / ref['grasps_per_s']:12.2f}x")
     t = {r["mode"]: r for r in totals}
-    line = f"mixed over per-object: {t['mixed']['grasps_per_s'] / t['per-object']['grasps_per_s']:.2f}x"
-    if "baseline" in t:
-        line += f"; mixed over the baseline commit {args.baseline_commit}: {t['mixed']['grasps_per_s'] / t['baseline']['grasps_per_s']:.2f}x"
-    print(line)
-    print("build s: models built (templates, finalize, solver, region samples, meshes); sim s: Verifier.run; "
-          "total: the shard functions, reading and writing included")
+    if t:
+        line = f"mixed over per-object: {t['mixed']['grasps_per_s'] / t['per-object']['grasps_per_s']:.2f}x"
+        if "baseline" in t:
+            line += f"; mixed over the baseline commit {args.baseline_commit}: {t['mixed']['grasps_per_s'] / t['baseline']['grasps_per_s']:.2f}x"
+        print(line)
+    if rows:
+        print("build s: models built (templates, finalize, solver, region samples, meshes); sim s: Verifier.run; "
+              "total: the shard functions, reading and writing included")
     for h, c in checks.items():
         print(f"same results, {h}: verdicts equal {c['verdicts_equal']}, largest float difference {c['max_abs_diff']:.3g}"
               f"{' (bit for bit)' if c['bitwise'] else ''}")

@@ -17,9 +17,9 @@ All terms are per grasp, written into ``terms[n, t]`` (see ``TERMS``) and differ
 * ``pen``    object surface samples inside the hand's capsules/boxes (sum of depths) plus hand
   keypoint spheres inside the object (sum of ``r - signed distance`` where positive; the built-in
   hands' spheres include radius-0 points on the palm's face). Inside/outside is decided on
-  detached copies without adjoint (the samples' hit masks; for the spheres a pseudo-normal
-  closest-point query, then the winding number only for those not clearly outside), so the
-  backward pass touches only penetrating pairs;
+  detached copies without adjoint (the samples' hit masks; for the spheres the winding-number signed
+  distance, queried only where the bound from the sphere's last query (its anchor: the signed distance is
+  1-Lipschitz) leaves the answer open), so the backward pass touches only penetrating pairs;
 * ``spen``   sum over sphere pairs of ``max(0, r_i + r_j - |p_i - p_j|)``;
 * ``fc``     a force-closure residual in the spirit of DexGraspNet's ``E_fc``: unit forces along the
   inward normals ``n_i`` of the contacts (every finger's resolved hand point, and the palm's centre
@@ -260,7 +260,11 @@ def _object_in_hand_terms(
                 wp.atomic_add(terms, n, term, depth)
 
 
-@wp.kernel
+FAR_ANCHOR = 1.0e15  # metres: the position of an anchor not yet set (its bound is never decisive)
+ANCHOR_TOL = 2.0e-6  # metres: float32 round-off allowance of the anchored bounds (positions ~1 m)
+
+
+@wp.kernel(enable_backward=False)
 def _sphere_inside(
     # Model:
     mesh_ids: wp.array(dtype=wp.uint64),
@@ -270,23 +274,32 @@ def _sphere_inside(
     grasp_object: wp.array(dtype=wp.int32),
     point_pos_detached: wp.array2d(dtype=wp.vec3),
     # Data out:
+    sphere_anchor: wp.array2d(dtype=wp.vec4),  # (x, y, z, signed distance) of the sphere's last exact query
     sphere_sign: wp.array2d(dtype=float),  # -1 centre inside, +1 outside, 0 sphere clear of the object
 ):
+    # The signed distance sd is 1-Lipschitz, so the last exact query at the anchor a bounds it here:
+    # sd(a) - |x - a| <= sd(x) <= sd(a) + |x - a|. The optimiser moves a sphere a fraction of a
+    # millimetre to a few millimetres a step, so most spheres' answer (clear / inside / outside but
+    # overlapping) is already decided by the bound; only the rest take the exact winding-number query
+    # (robust on any mesh) and become the new anchor. Exact: the same answer as querying every sphere.
     n, i = wp.tid()
     p = sphere_start + i
-    mesh = mesh_ids[grasp_object[n]]
     x = point_pos_detached[n, p]
     r = point_radius[p]
+    a = sphere_anchor[n, i]
+    dx = wp.length(x - wp.vec3(a[0], a[1], a[2])) + ANCHOR_TOL
+    lo = a[3] - dx
+    hi = a[3] + dx
     s = float(0.0)
-    # first the cheap closest-point query with the pseudo-normal sign (exact on watertight, non
-    # self-intersecting meshes): most spheres are outside and clear of the object and stop here;
-    # the rest take the winding-number sign, robust on any mesh
-    q = wp.mesh_query_point_sign_normal(mesh, x, MAX_QUERY, 1.0e-3)
-    clear = False
-    if q.result:
-        clear = q.sign * wp.length(x - wp.mesh_eval_position(mesh, q.face, q.u, q.v)) >= r
-    if not clear:
-        sd = signed_distance(mesh, x)
+    if lo >= r:
+        s = 0.0
+    elif hi < 0.0:
+        s = -1.0
+    elif lo >= 0.0 and hi < r:
+        s = 1.0
+    else:
+        sd = signed_distance(mesh_ids[grasp_object[n]], x)
+        sphere_anchor[n, i] = wp.vec4(x[0], x[1], x[2], sd)
         if r - sd > 0.0:
             s = wp.where(sd < 0.0, -1.0, 1.0)
     sphere_sign[n, i] = s
@@ -686,6 +699,12 @@ class EnergyModel:
         )
 
 
+def _no_anchors(m: EnergyModel, n: int) -> wp.array:
+    """Sphere anchors so far away that their bound decides nothing: every sphere's first inside test queries."""
+    return wp.full((n, max(1, m.num_spheres)), wp.vec4(FAR_ANCHOR, FAR_ANCHOR, FAR_ANCHOR, 0.0), dtype=wp.vec4,
+                   device=m.hand.device)
+
+
 @dataclass
 class EnergyData:
     """Per-batch energy state: FK state, selections, per-term values and totals."""
@@ -699,6 +718,7 @@ class EnergyData:
     link_pose_detached: wp.array  # (N, L) copies without gradient, for cheap inside/outside tests
     point_pos_detached: wp.array  # (N, P)
     sphere_sign: wp.array  # (N, spheres): -1 inside, +1 outside, 0 clear (from the detached copy)
+    sphere_anchor: wp.array  # (N, spheres) vec4: where each sphere's signed distance was last queried, and its value
     sample_hits: wp.array  # (N, samples): which primitives each object sample is inside (from the detached copy)
     fc_x: wp.array  # (N,) force-closure sums: weighted contact positions, normals, torques
     fc_f: wp.array
@@ -707,6 +727,7 @@ class EnergyData:
     pre_link_detached: wp.array | None = None
     pre_point_detached: wp.array | None = None
     pre_sphere_sign: wp.array | None = None
+    pre_sphere_anchor: wp.array | None = None
     pre_sample_hits: wp.array | None = None
     touch_sel: wp.array | None = None  # (N, F) the touch term's candidate per finger (point index, -1: none)
     squeeze_sel: wp.array | None = None  # (N, F + palm points) the squeeze term's touching points (-1: not touching)
@@ -725,6 +746,7 @@ class EnergyData:
             pre = dict(pre=p, pre_link_detached=wp.zeros((n, m.hand.num_links), dtype=wp.transform, device=dev),
                        pre_point_detached=wp.zeros((n, m.hand.num_points), dtype=wp.vec3, device=dev),
                        pre_sphere_sign=wp.zeros((n, max(1, m.num_spheres)), dtype=float, device=dev),
+                       pre_sphere_anchor=_no_anchors(m, n),
                        pre_sample_hits=wp.zeros((n, m.objects.num_samples), dtype=wp.int32, device=dev))
         return EnergyData(
             fk=fk,
@@ -736,6 +758,7 @@ class EnergyData:
             link_pose_detached=wp.zeros((n, m.hand.num_links), dtype=wp.transform, device=dev),
             point_pos_detached=wp.zeros((n, m.hand.num_points), dtype=wp.vec3, device=dev),
             sphere_sign=wp.zeros((n, max(1, m.num_spheres)), dtype=float, device=dev),
+            sphere_anchor=_no_anchors(m, n),
             sample_hits=wp.zeros((n, m.objects.num_samples), dtype=wp.int32, device=dev),
             fc_x=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
             fc_f=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
@@ -764,6 +787,14 @@ def energy_data(m: EnergyModel, grasp_object, root_pos, root_quat_wxyz, q, hand_
     return d
 
 
+def forget_anchors(d: EnergyData):
+    """Forget every sphere anchor of ``d``: the next inside test queries every sphere (the cost of a first
+    evaluation; the values do not change). Graph-capturable."""
+    for a in (d.sphere_anchor, d.pre_sphere_anchor):
+        if a is not None:
+            a.fill_(wp.vec4(FAR_ANCHOR, FAR_ANCHOR, FAR_ANCHOR, 0.0))
+
+
 def energy_and_gradient(m: EnergyModel, d: EnergyData, tape, seed):
     """Energy of every grasp and its gradient (into ``d.fk.root_pos.grad``, ``root_quat.grad``,
     ``q.grad``); ``seed`` is a ones array of length N. Graph-capturable."""
@@ -776,7 +807,7 @@ def energy_and_gradient(m: EnergyModel, d: EnergyData, tape, seed):
     tape.backward(grads={d.total: seed})
 
 
-def _penetration(m: EnergyModel, d: EnergyData, fk: FKData, link_det, point_det, sphere_sign, hits, term: int):
+def _penetration(m: EnergyModel, d: EnergyData, fk: FKData, link_det, point_det, sphere_sign, sphere_anchor, hits, term: int):
     """The ``pen`` term of the hand in ``fk`` (its detached copies already written) into ``d.terms[:, term]``."""
     n, dev, o = d.fk.num_grasps, m.hand.device, m.objects
     geoms = (m.geom_link, m.geom_kind, m.geom_pose, m.geom_size, m.geom_link.shape[0], o.samples, d.grasp_object)
@@ -787,7 +818,7 @@ def _penetration(m: EnergyModel, d: EnergyData, fk: FKData, link_det, point_det,
     if m.num_spheres:
         wp.launch(_sphere_inside, dim=(n, m.num_spheres),
                   inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, point_det],
-                  outputs=[sphere_sign], device=dev, record_tape=False)  # no adjoint: its inputs are detached
+                  outputs=[sphere_anchor, sphere_sign], device=dev, record_tape=False)  # no adjoint: its inputs are detached
         wp.launch(_hand_in_object_terms, dim=(n, m.num_spheres),
                   inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, fk.point_pos, sphere_sign, term],
                   outputs=[d.terms], device=dev)
@@ -809,7 +840,7 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
         wp.launch(_aux_terms, dim=(n, m.num_aux), inputs=[o.mesh_ids, m.aux_start, 1.0 / m.num_aux, d.grasp_object, d.fk.point_pos],
                   outputs=[d.terms], device=dev)
     wp.launch(_joint_terms, dim=(n, m.hand.dof), inputs=[m.lower, m.upper, d.fk.q], outputs=[d.terms], device=dev)
-    _penetration(m, d, d.fk, d.link_pose_detached, d.point_pos_detached, d.sphere_sign, d.sample_hits, T_PEN)
+    _penetration(m, d, d.fk, d.link_pose_detached, d.point_pos_detached, d.sphere_sign, d.sphere_anchor, d.sample_hits, T_PEN)
     if m.pairs.shape[0]:
         wp.launch(_self_penetration_terms, dim=(n, m.pairs.shape[0]),
                   inputs=[m.pairs, m.hand.point_radius, d.fk.point_pos, d.point_pos_detached], outputs=[d.terms], device=dev)
@@ -823,7 +854,7 @@ def grasp_energy(m: EnergyModel, d: EnergyData):
                   record_tape=False)
         wp.launch(_detach_vec3, dim=p.point_pos.shape, inputs=[p.point_pos], outputs=[d.pre_point_detached], device=dev,
                   record_tape=False)
-        _penetration(m, d, p, d.pre_link_detached, d.pre_point_detached, d.pre_sphere_sign, d.pre_sample_hits, T_PRE)
+        _penetration(m, d, p, d.pre_link_detached, d.pre_point_detached, d.pre_sphere_sign, d.pre_sphere_anchor, d.pre_sample_hits, T_PRE)
     if m.use_touch:  # every finger without a target by its closest candidate
         wp.launch(_touch_select, dim=(n, m.num_fingers), inputs=[o.mesh_ids, m.touch_start, m.touch_idx, d.grasp_object, d.obj_sel,
                   d.point_pos_detached], outputs=[d.touch_sel], device=dev, record_tape=False)  # no adjoint: detached

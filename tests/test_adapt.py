@@ -14,7 +14,7 @@ from cordex_warp.adapt_reference import TorchEnergy, TorchMesh
 from cordex_warp.contacts import ContactSet, from_regions
 from cordex_warp.errors import CordexError
 from cordex_warp.grasps import load_grasps
-from cordex_warp.kernels.losses import TERMS, energy_and_gradient, energy_data
+from cordex_warp.kernels.losses import TERMS, energy_and_gradient, energy_data, forget_anchors, grasp_energy
 from cordex_warp.kernels.proximity import primitive_core_point
 from cordex_warp.objects import generate_object
 from cordex_warp.objects.asset import ObjectAsset
@@ -94,6 +94,44 @@ def test_energy_and_gradients_match_torch_reference(hands, drill, name, designat
     for g, r in ((gq, qt.grad), (gp, pt.grad), (gr, rt.grad[:, [1, 2, 3, 0]])):
         r = r.numpy()
         assert np.linalg.norm(g - r) <= 1e-4 * np.linalg.norm(r) + 1e-6
+
+
+@pytest.mark.parametrize("name,category", [("inspire", "drill"), ("shadow", "stapler")])
+def test_anchored_inside_test_answers_as_querying_every_sphere(hands, name, category, device):
+    # the keypoint spheres' inside test queries only where the bound from a sphere's last query leaves the answer
+    # open; along a walk of optimiser-sized steps its answers and the energy must be those of a fresh evaluation
+    # (every sphere queried), and most spheres must be decided without a query. The stapler carries needle
+    # triangles (where the pseudo-normal sign, no longer used, was wrong).
+    obj_asset = generate_object(category, 0, 0)
+    ad = Adapter(hands[name], [obj_asset], [from_regions(obj_asset)], device,
+                 AdaptConfig(num_samples=256, seed=5, weights={"pre": 3000.0}))
+    obj, rp, rq, q, hs, osel = _state(ad, 16, shrink=0.9)
+    rng = np.random.default_rng(0)
+    walk = energy_data(ad.model, obj, rp, rq, q, hs, osel, requires_grad=False)
+    queried, total = 0, 0
+    for step in range(12):
+        if step:
+            rp = rp + rng.normal(0.0, 0.002, rp.shape)
+            q = np.clip(q + rng.normal(0.0, 0.02, q.shape), hands[name].lower, hands[name].upper)
+            walk.fk.root_pos.assign(rp.astype(np.float32))
+            walk.fk.q.assign(q.astype(np.float32))
+        before = walk.sphere_anchor.numpy().copy()
+        grasp_energy(ad.model, walk)
+        fresh = energy_data(ad.model, obj, rp, rq, q, hs, osel, requires_grad=False)
+        grasp_energy(ad.model, fresh)
+        np.testing.assert_array_equal(walk.sphere_sign.numpy(), fresh.sphere_sign.numpy())
+        np.testing.assert_array_equal(walk.pre_sphere_sign.numpy(), fresh.pre_sphere_sign.numpy())
+        np.testing.assert_allclose(walk.terms.numpy(), fresh.terms.numpy(), rtol=1e-5, atol=1e-9)  # GPU: atomic sums reorder
+        if step:
+            queried += int((walk.sphere_anchor.numpy() != before).any(-1).sum())
+            total += before.shape[0] * before.shape[1]
+    signs = walk.sphere_sign.numpy()
+    assert (signs == -1).any() and (signs == 1).any() and (signs == 0).any()  # every answer occurs
+    assert queried < 0.25 * total  # 2 mm / 0.02 rad steps: most spheres decided by their anchors
+    forget_anchors(walk)
+    grasp_energy(ad.model, walk)
+    assert (walk.sphere_anchor.numpy()[..., 0] < 1e3).all()  # forgotten: every sphere queried again
+    np.testing.assert_allclose(walk.terms.numpy(), fresh.terms.numpy(), rtol=1e-5, atol=1e-9)
 
 
 def test_squeeze_term_alone_matches_torch_reference_with_the_palm_reacting(hands, drill, device):
