@@ -34,6 +34,58 @@ def _sync(device):
     wp.synchronize_device(device)
 
 
+STEP_KERNELS = ("_step_vec3", "_step_quat", "_step_q", "_resample", "_accept", "_tick")
+
+
+def _kernel_key(name: str) -> str:
+    """A timing record's kernel ("forward kernel _step_q_1a2b3c4d") without its module hash."""
+    key = name.split()[-1]
+    head, _, tail = key.rpartition("_")
+    return head if head and len(tail) == 8 and all(c in "0123456789abcdef" for c in tail) else key
+
+
+def loop_profile(ad, n, iterations, device):
+    """GPU kernel time per iteration inside the optimiser's loop, split into the energy + gradient and the
+    optimiser's own step / accept kernels: the same run again (same seed, so the same states) with the loop
+    launched without a graph, a few iterations at 10, 50 and 90 % of it timed kernel by kernel."""
+    import warp as wp
+
+    import cordex_warp.adapt as adapt_mod
+
+    sampled = {int(f * iterations) + k for f in (0.1, 0.5, 0.9) for k in range(3)}
+    saved = adapt_mod._repeat
+    per_it, calls = [], []
+
+    def repeat(fn, times, use_graph, dev):
+        first = not per_it and not calls  # the loop; later calls (the closing) run as they would
+        calls.append(times)
+        if not first:
+            return saved(fn, times, use_graph, dev)
+        for i in range(times):
+            if i in sampled:
+                wp.synchronize_device(dev)
+                wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+                fn()
+                wp.synchronize_device(dev)
+                per_it.append((i, wp.timing_end()))
+            else:
+                fn()
+
+    adapt_mod._repeat = repeat
+    try:
+        ad.run(n, capture=False)
+    finally:
+        adapt_mod._repeat = saved
+    rows = []
+    for i, results in per_it:
+        step = sum(r.elapsed for r in results if _kernel_key(r.name) in STEP_KERNELS)
+        total = sum(r.elapsed for r in results)
+        rows.append({"iteration": i, "kernels_ms": total, "step_ms": step, "energy_gradient_ms": total - step})
+    by = lambda f: [r for r in rows if int(f * iterations) <= r["iteration"] < int(f * iterations) + 3]  # noqa: E731
+    return {"iterations": rows, **{f"energy_gradient_ms_at_{int(f * 100)}": statistics.median(r["energy_gradient_ms"] for r in by(f))
+                                   for f in (0.1, 0.5, 0.9) if by(f)}}
+
+
 def bench_hand(hand_name, args, device):
     import torch
     import warp as wp
@@ -142,6 +194,7 @@ def bench_hand(hand_name, args, device):
     run_s = time.perf_counter() - t
     opt_s = ad.timings["optimise_s"]
     cd = np.nanmax(res["contact_distance"], axis=1) * 1000
+    loop = loop_profile(ad, n, args.iterations, device) if is_cuda else {}
     return {
         "hand": hand_name, "dof": hand.dof, "grasps": n, "samples": args.samples, "torch_grasps_timed": nt,
         "warp_ms": warp_ms, "torch_ms": torch_ms, "speedup": torch_ms / warp_ms,
@@ -149,7 +202,7 @@ def bench_hand(hand_name, args, device):
         "iterations": args.iterations, "oversample": cfg.oversample, "adapt_s": run_s, "grasps_per_s": n / run_s, "optimise_s": opt_s,
         "optimised_grasps_per_s": n / opt_s, "ms_per_iteration": ad.timings["loop_s"] / args.iterations * 1e3,
         "init_s": ad.timings["init_s"], "loop_s": ad.timings["loop_s"], "close_s": ad.timings.get("close_s", 0.0), "timings": ad.timings,
-        "kernel_profile_ms": profile,
+        "kernel_profile_ms": profile, "loop_profile": loop,
         # the issue's bar: fingers with targets within 2 mm, < 1 mm interpenetration, joints in limits
         "ok": float(grasp_checks(res).mean()),
         "median_contact_mm": float(np.nanmedian(cd)), "median_penetration_mm": float(np.median(res["penetration"]) * 1000),
@@ -195,6 +248,12 @@ def main():
     print("grasps/s: grasps returned, end to end (start search, iterations, closing, metrics, selection) over total s; "
           f"oversample {rows[0]['oversample']} (grasps optimised per grasp returned); ok: fraction of the returned grasps with "
           "every finger with a target within 2 mm, < 1 mm interpenetration, joints in limits")
+    for r in rows:
+        lp = r["loop_profile"]
+        if lp:
+            print(f"{r['hand']} energy + gradient inside the loop ({r['grasps'] * r['oversample']} grasps; kernel time per iteration, "
+                  "median of 3 at 10 / 50 / 90 % of it): " + " / ".join(f"{lp.get(f'energy_gradient_ms_at_{p}', float('nan')):.2f}"
+                                                                       for p in (10, 50, 90)) + " ms")
     for r in rows:
         if r["kernel_profile_ms"]:
             print(f"{r['hand']} energy+gradient kernels (ms): " + ", ".join(f"{k[:48]} {v:.2f}" for k, v in r["kernel_profile_ms"]))
