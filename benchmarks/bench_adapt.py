@@ -76,14 +76,18 @@ def loop_profile(ad, n, iterations, device):
         ad.run(n, capture=False)
     finally:
         adapt_mod._repeat = saved
-    rows = []
+    rows, mid = [], {}
     for i, results in per_it:
+        if int(0.5 * iterations) <= i < int(0.5 * iterations) + 3:
+            for r in results:
+                mid[r.name] = mid.get(r.name, 0.0) + r.elapsed / 3
         step = sum(r.elapsed for r in results if _kernel_key(r.name) in STEP_KERNELS)
         total = sum(r.elapsed for r in results)
         rows.append({"iteration": i, "kernels_ms": total, "step_ms": step, "energy_gradient_ms": total - step})
     by = lambda f: [r for r in rows if int(f * iterations) <= r["iteration"] < int(f * iterations) + 3]  # noqa: E731
-    return {"iterations": rows, **{f"energy_gradient_ms_at_{int(f * 100)}": statistics.median(r["energy_gradient_ms"] for r in by(f))
-                                   for f in (0.1, 0.5, 0.9) if by(f)}}
+    medians = {f"energy_gradient_ms_at_{int(f * 100)}": statistics.median(r["energy_gradient_ms"] for r in by(f))
+               for f in (0.1, 0.5, 0.9) if by(f)}
+    return {"iterations": rows, "kernels_at_50": sorted(mid.items(), key=lambda kv: -kv[1])[:10], **medians}
 
 
 def bench_hand(hand_name, args, device):
@@ -253,7 +257,8 @@ def main():
         if lp:
             print(f"{r['hand']} energy + gradient inside the loop ({r['grasps'] * r['oversample']} grasps; kernel time per iteration, "
                   "median of 3 at 10 / 50 / 90 % of it): " + " / ".join(f"{lp.get(f'energy_gradient_ms_at_{p}', float('nan')):.2f}"
-                                                                       for p in (10, 50, 90)) + " ms")
+                                                                       for p in (10, 50, 90)) + " ms; at 50 %: "
+                  + ", ".join(f"{_kernel_key(k)} {v:.2f}" for k, v in lp["kernels_at_50"]))
     for r in rows:
         if r["kernel_profile_ms"]:
             print(f"{r['hand']} energy+gradient kernels (ms): " + ", ".join(f"{k[:48]} {v:.2f}" for k, v in r["kernel_profile_ms"]))
