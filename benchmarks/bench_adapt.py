@@ -47,7 +47,8 @@ def _kernel_key(name: str) -> str:
 def loop_profile(ad, n, iterations, device):
     """GPU kernel time per iteration inside the optimiser's loop, split into the energy + gradient and the
     optimiser's own step / accept kernels: the same run again (same seed, so the same states) with the loop
-    launched without a graph, a few iterations at 10, 50 and 90 % of it timed kernel by kernel."""
+    launched without a graph, a few iterations at 10, 50 and 90 % of it timed kernel by kernel. Replaces
+    ``ad.timings`` with that run's."""
     import warp as wp
 
     import cordex_warp.adapt as adapt_mod
@@ -198,14 +199,15 @@ def bench_hand(hand_name, args, device):
     run_s = time.perf_counter() - t
     opt_s = ad.timings["optimise_s"]
     cd = np.nanmax(res["contact_distance"], axis=1) * 1000
+    timings = dict(ad.timings)  # the graph-launched run's (the profile's run below replaces ad.timings)
     loop = loop_profile(ad, n, args.iterations, device) if is_cuda else {}
     return {
         "hand": hand_name, "dof": hand.dof, "grasps": n, "samples": args.samples, "torch_grasps_timed": nt,
         "warp_ms": warp_ms, "torch_ms": torch_ms, "speedup": torch_ms / warp_ms,
         "term_rel_err": term_err, "grad_rel_err": grad_err,
         "iterations": args.iterations, "oversample": cfg.oversample, "adapt_s": run_s, "grasps_per_s": n / run_s, "optimise_s": opt_s,
-        "optimised_grasps_per_s": n / opt_s, "ms_per_iteration": ad.timings["loop_s"] / args.iterations * 1e3,
-        "init_s": ad.timings["init_s"], "loop_s": ad.timings["loop_s"], "close_s": ad.timings.get("close_s", 0.0), "timings": ad.timings,
+        "optimised_grasps_per_s": n / opt_s, "ms_per_iteration": timings["loop_s"] / args.iterations * 1e3,
+        "init_s": timings["init_s"], "loop_s": timings["loop_s"], "close_s": timings.get("close_s", 0.0), "timings": timings,
         "kernel_profile_ms": profile, "loop_profile": loop,
         # the issue's bar: fingers with targets within 2 mm, < 1 mm interpenetration, joints in limits
         "ok": float(grasp_checks(res).mean()),

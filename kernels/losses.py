@@ -281,7 +281,8 @@ def _sphere_inside(
     # sd(a) - |x - a| <= sd(x) <= sd(a) + |x - a|. The optimiser moves a sphere a fraction of a
     # millimetre to a few millimetres a step, so most spheres' answer (clear / inside / outside but
     # overlapping) is already decided by the bound; only the rest take the exact winding-number query
-    # (robust on any mesh) and become the new anchor. Exact: the same answer as querying every sphere.
+    # and become the new anchor. The same answer as querying every sphere wherever the winding-number signed
+    # distance is 1-Lipschitz, i.e. on watertight meshes (every object asset is checked watertight).
     n, i = wp.tid()
     p = sphere_start + i
     x = point_pos_detached[n, p]

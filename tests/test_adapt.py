@@ -130,7 +130,8 @@ def test_anchored_inside_test_answers_as_querying_every_sphere(hands, name, cate
     assert queried < 0.25 * total  # 2 mm / 0.02 rad steps: most spheres decided by their anchors
     forget_anchors(walk)
     grasp_energy(ad.model, walk)
-    assert (walk.sphere_anchor.numpy()[..., 0] < 1e3).all()  # forgotten: every sphere queried again
+    for anchors in (walk.sphere_anchor, walk.pre_sphere_anchor):  # forgotten: every sphere queried again
+        assert (anchors.numpy()[..., 0] < 1e3).all()
     np.testing.assert_allclose(walk.terms.numpy(), fresh.terms.numpy(), rtol=1e-5, atol=1e-9)
 
 
