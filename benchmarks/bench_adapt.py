@@ -58,7 +58,7 @@ def loop_profile(ad, n, iterations, device):
     per_it, calls = [], []
 
     def repeat(fn, times, use_graph, dev):
-        first = not per_it and not calls  # the loop; later calls (the closing) run as they would
+        first = not calls  # the loop; later calls (the closing) run as they would
         calls.append(times)
         if not first:
             return saved(fn, times, use_graph, dev)

@@ -245,6 +245,8 @@ def main():
     ap.add_argument("--fill-only", action="store_true", help="with --fill: only the full batches (not the main job's layouts)")
     ap.add_argument("--out", default=None, help="write the numbers as JSON here")
     args = ap.parse_args()
+    if args.fill_only and args.fill < 1:
+        ap.error("--fill-only times the full batches: give their size with --fill B")
 
     from cordex_warp.warp_setup import init_warp
 

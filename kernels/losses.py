@@ -262,6 +262,7 @@ def _object_in_hand_terms(
 
 FAR_ANCHOR = 1.0e15  # metres: the position of an anchor not yet set (its bound is never decisive)
 ANCHOR_TOL = 2.0e-6  # metres: float32 round-off allowance of the anchored bounds (positions ~1 m)
+NO_ANCHOR = wp.vec4(FAR_ANCHOR, FAR_ANCHOR, FAR_ANCHOR, 0.0)  # an anchor not yet set
 
 
 @wp.kernel(enable_backward=False)
@@ -702,8 +703,7 @@ class EnergyModel:
 
 def _no_anchors(m: EnergyModel, n: int) -> wp.array:
     """Sphere anchors so far away that their bound decides nothing: every sphere's first inside test queries."""
-    return wp.full((n, max(1, m.num_spheres)), wp.vec4(FAR_ANCHOR, FAR_ANCHOR, FAR_ANCHOR, 0.0), dtype=wp.vec4,
-                   device=m.hand.device)
+    return wp.full((n, max(1, m.num_spheres)), NO_ANCHOR, dtype=wp.vec4, device=m.hand.device)
 
 
 @dataclass
@@ -793,7 +793,7 @@ def forget_anchors(d: EnergyData):
     evaluation; the values do not change). Graph-capturable."""
     for a in (d.sphere_anchor, d.pre_sphere_anchor):
         if a is not None:
-            a.fill_(wp.vec4(FAR_ANCHOR, FAR_ANCHOR, FAR_ANCHOR, 0.0))
+            a.fill_(NO_ANCHOR)
 
 
 def energy_and_gradient(m: EnergyModel, d: EnergyData, tape, seed):
