@@ -201,27 +201,70 @@ def _joint_terms(
 MASK_GEOMS = 30  # primitives 0-29 have their own bit in a sample's hit mask; bit 30: "one of the others"
 
 
-@wp.kernel
-def _object_in_hand_hits(
+@wp.func
+def primitive_bound(kind: int, size: wp.vec3):
+    """Radius of a sphere about the primitive's origin that holds every point of it."""
+    r = float(0.0)
+    if kind == GEOM_CAPSULE:
+        r = size[0] + size[1]
+    elif kind == GEOM_SPHERE:
+        r = size[0]
+    elif kind == GEOM_CYLINDER:
+        r = wp.sqrt(size[0] * size[0] + size[1] * size[1])
+    else:
+        r = wp.length(size)
+    return r
+
+
+BOUND_SLACK = 1.0e-5  # metres (and the same relative): float32 round-off allowance of the bounding spheres
+
+
+@wp.kernel(enable_backward=False)
+def _geom_frames(
     # Model:
     geom_link: wp.array(dtype=wp.int32),
     geom_kind: wp.array(dtype=wp.int32),
     geom_pose: wp.array(dtype=wp.transform),
     geom_size: wp.array(dtype=wp.vec3),
+    # Data in:
+    link_pose_detached: wp.array2d(dtype=wp.transform),
+    # Data out:
+    geom_inv: wp.array2d(dtype=wp.transform),  # (grasp, geom) world -> primitive frame
+    geom_bound: wp.array2d(dtype=wp.vec4),  # (grasp, geom) world centre, squared bounding radius (with slack)
+):
+    n, g = wp.tid()
+    X = wp.transform_multiply(link_pose_detached[n, geom_link[g]], geom_pose[g])
+    geom_inv[n, g] = wp.transform_inverse(X)
+    c = wp.transform_get_translation(X)
+    r = primitive_bound(geom_kind[g], geom_size[g]) * (1.0 + BOUND_SLACK) + BOUND_SLACK
+    geom_bound[n, g] = wp.vec4(c[0], c[1], c[2], r * r)
+
+
+@wp.kernel(enable_backward=False)
+def _object_in_hand_hits(
+    # Model:
+    geom_kind: wp.array(dtype=wp.int32),
+    geom_size: wp.array(dtype=wp.vec3),
     num_geoms: int,
     samples: wp.array2d(dtype=wp.vec3),
     # Data in:
     grasp_object: wp.array(dtype=wp.int32),
-    link_pose_detached: wp.array2d(dtype=wp.transform),
+    geom_inv: wp.array2d(dtype=wp.transform),
+    geom_bound: wp.array2d(dtype=wp.vec4),
     # Data out:
     hits: wp.array2d(dtype=wp.int32),  # (grasp, sample): bit g set if sample is inside primitive g
 ):
+    # A sample outside a primitive's bounding sphere is outside the primitive: most pairs stop at that test
+    # (a few flops) instead of the primitive's own (a transform and a distance)
     n, s = wp.tid()
     x = samples[grasp_object[n], s]
     bits = int(0)
     for g in range(num_geoms):
-        if geom_point_depth(link_pose_detached[n, geom_link[g]], geom_pose[g], geom_kind[g], geom_size[g], x) > 0.0:
-            bits = bits | (1 << wp.min(g, MASK_GEOMS))
+        b = geom_bound[n, g]
+        dx = x - wp.vec3(b[0], b[1], b[2])
+        if wp.dot(dx, dx) < b[3]:
+            if primitive_depth(geom_kind[g], geom_size[g], wp.transform_point(geom_inv[n, g], x)) > 0.0:
+                bits = bits | (1 << wp.min(g, MASK_GEOMS))
     hits[n, s] = bits
 
 
@@ -721,6 +764,8 @@ class EnergyData:
     sphere_sign: wp.array  # (N, spheres): -1 inside, +1 outside, 0 clear (from the detached copy)
     sphere_anchor: wp.array  # (N, spheres) vec4: where each sphere's signed distance was last queried, and its value
     sample_hits: wp.array  # (N, samples): which primitives each object sample is inside (from the detached copy)
+    geom_inv: wp.array  # (N, primitives) scratch of the inside test: world -> primitive frames (detached)
+    geom_bound: wp.array  # (N, primitives) vec4: and their bounding spheres (world centre, squared radius)
     fc_x: wp.array  # (N,) force-closure sums: weighted contact positions, normals, torques
     fc_f: wp.array
     fc_t: wp.array
@@ -761,6 +806,8 @@ class EnergyData:
             sphere_sign=wp.zeros((n, max(1, m.num_spheres)), dtype=float, device=dev),
             sphere_anchor=_no_anchors(m, n),
             sample_hits=wp.zeros((n, m.objects.num_samples), dtype=wp.int32, device=dev),
+            geom_inv=wp.zeros((n, max(1, m.geom_link.shape[0])), dtype=wp.transform, device=dev),
+            geom_bound=wp.zeros((n, max(1, m.geom_link.shape[0])), dtype=wp.vec4, device=dev),
             fc_x=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
             fc_f=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
             fc_t=wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=requires_grad),
@@ -812,8 +859,12 @@ def _penetration(m: EnergyModel, d: EnergyData, fk: FKData, link_det, point_det,
     """The ``pen`` term of the hand in ``fk`` (its detached copies already written) into ``d.terms[:, term]``."""
     n, dev, o = d.fk.num_grasps, m.hand.device, m.objects
     geoms = (m.geom_link, m.geom_kind, m.geom_pose, m.geom_size, m.geom_link.shape[0], o.samples, d.grasp_object)
-    wp.launch(_object_in_hand_hits, dim=(n, o.num_samples), inputs=[*geoms, link_det], outputs=[hits],
-              device=dev, record_tape=False)  # no adjoint: its inputs are detached
+    # no adjoints: their inputs are detached (the frames are scratch, read only by the hit test)
+    wp.launch(_geom_frames, dim=(n, m.geom_link.shape[0]), inputs=[m.geom_link, m.geom_kind, m.geom_pose, m.geom_size, link_det],
+              outputs=[d.geom_inv, d.geom_bound], device=dev, record_tape=False)
+    wp.launch(_object_in_hand_hits, dim=(n, o.num_samples),
+              inputs=[m.geom_kind, m.geom_size, m.geom_link.shape[0], o.samples, d.grasp_object, d.geom_inv, d.geom_bound],
+              outputs=[hits], device=dev, record_tape=False)
     wp.launch(_object_in_hand_terms, dim=(n, o.num_samples), inputs=[*geoms, fk.link_pose, link_det, hits, term],
               outputs=[d.terms], device=dev)
     if m.num_spheres:

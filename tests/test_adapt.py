@@ -571,6 +571,43 @@ def test_reported_interpenetration_matches_the_analytic_depth_of_every_primitive
     np.testing.assert_allclose(r["penetration"], depth, atol=5e-4)
 
 
+@pytest.mark.parametrize("name", ["inspire", "shadow"])
+def test_sample_hit_mask_is_a_numpy_inside_test_of_every_primitive(hands, drill, name, device):
+    """The penetration term's hit mask (which primitives each object sample is inside; most pairs are cut by
+    bounding spheres before the primitive's own test) against every pair tested in NumPy, from the hand's NumPy
+    forward kinematics, on grasps pulled into the drill. Only samples on a primitive's surface may differ."""
+    from cordex_warp.transforms import quat_to_mat
+
+    h = hands[name]
+    ad = Adapter(h, [drill], [from_regions(drill)], device, AdaptConfig(num_samples=512, seed=2))
+    obj, rp, rq, q, hs, osel = _state(ad, 6, shrink=0.7)
+    d = energy_data(ad.model, obj, rp, rq, q, hs, osel, requires_grad=False)
+    grasp_energy(ad.model, d)
+    hits = d.sample_hits.numpy().copy()
+    x = ad.objects.samples.numpy()[0].astype(np.float64)  # (S, 3) the drill's samples, object frame
+    R, P = h.fk_numpy(rp.astype(np.float32).astype(np.float64), rq, q.astype(np.float32).astype(np.float64))
+    expect, margin = np.zeros_like(hits), np.full(hits.shape, np.inf)
+    for g, geom in enumerate(h.geoms):
+        for i in range(len(q)):
+            Rg = R[i, geom.link] @ quat_to_mat(geom.pose.q)
+            local = (x - (R[i, geom.link] @ geom.pose.p + P[i, geom.link])) @ Rg  # world -> primitive frame
+            r, hl = geom.size[0], geom.size[1]
+            if geom.kind == "capsule":
+                depth = r - np.linalg.norm(local - np.stack([0 * local[:, 0], 0 * local[:, 0], np.clip(local[:, 2], -hl, hl)], 1), axis=1)
+            elif geom.kind == "sphere":
+                depth = r - np.linalg.norm(local, axis=1)
+            elif geom.kind == "cylinder":
+                depth = np.minimum(r - np.linalg.norm(local[:, :2], axis=1), hl - np.abs(local[:, 2]))
+            else:
+                depth = (np.asarray(geom.size) - np.abs(local)).min(1)
+            expect[i] |= np.where(depth > 0, 1 << min(g, 30), 0)
+            margin[i] = np.minimum(margin[i], np.abs(depth))
+    assert (expect != 0).sum() > 20  # the case this is about: samples inside several primitives
+    differ = hits != expect
+    assert (margin[differ] < 1e-5).all(), (differ.sum(), margin[differ].max())
+    assert differ.mean() < 1e-3
+
+
 @wp.kernel
 def _core_points_kernel(kind: wp.array(dtype=wp.int32), size: wp.array(dtype=wp.vec3), out: wp.array2d(dtype=wp.vec3)):
     g, k = wp.tid()
