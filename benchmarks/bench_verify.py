@@ -2,6 +2,7 @@
 
     python benchmarks/bench_verify.py --device cuda:0                 # 4096 grasps per hand on the GPU
     python benchmarks/bench_verify.py --device cpu --grasps 4 --cpu-grasps 2 --adapt-iterations 20   # smoke test
+    python benchmarks/bench_verify.py --device cuda:0 --variants '[{"contacts_per_world": 64}]' --profile 10
 
 For each hand: grasps are adapted (a short run of the adaptation stage) on a generated object
 of --category; then the same verification protocol (D(R,O)'s defaults, ``VerifyConfig``) runs
@@ -52,19 +53,35 @@ def bench_hand(name, args, device, tmp):
     export_hand(hand, "usd", hand_usd)
     n = args.grasps
     rp, rq, q = _grasps(hand, asset, 2 * n, args.adapt_iterations, device)
-    cfg = VerifyConfig(mode=args.mode)
+    base = {"mode": args.mode, **json.loads(args.verify or "{}")}
+    cfg = VerifyConfig(**base)
 
-    t = time.perf_counter()
-    v = Verifier(hand, hand_usd, obj_usd, asset, n, cfg, device)
-    build_s = time.perf_counter() - t
-    t = time.perf_counter()
-    v.run(rp[:n], rq[:n], q[:n])  # warm-up: compilation, graph capture
-    wp.synchronize_device(device)
-    warm_s = time.perf_counter() - t
-    t = time.perf_counter()
-    res = v.run(rp[n:], rq[n:], q[n:])
-    wp.synchronize_device(device)
-    batch_s = time.perf_counter() - t
+    def timed(c):
+        t = time.perf_counter()
+        v = Verifier(hand, hand_usd, obj_usd, asset, n, c, device)
+        build_s = time.perf_counter() - t
+        t = time.perf_counter()
+        v.run(rp[:n], rq[:n], q[:n])  # warm-up: compilation, graph capture
+        wp.synchronize_device(device)
+        warm_s = time.perf_counter() - t
+        t = time.perf_counter()
+        res = v.run(rp[n:], rq[n:], q[n:])
+        wp.synchronize_device(device)
+        return v, res, build_s, warm_s, time.perf_counter() - t
+
+    v, res, build_s, warm_s, batch_s = timed(cfg)
+    profile = step_profile(v, args.profile, device) if args.profile else None
+    worlds = v.worlds
+    del v
+    variants = []
+    for extra in json.loads(args.variants or "[]"):  # other settings, the same grasps, one after the other
+        vv, rr, _, _, bs = timed(VerifyConfig(**{**base, **extra}))
+        del vv
+        variants.append({"settings": extra, "batch_s": bs, "grasps_per_s": n / bs, "success": int(rr["success"].sum()),
+                         "stable": int(rr["stable"].sum()), "overflow": int((rr["overflow"] != 0).sum()),
+                         # the share of grasps with the first configuration's verdicts, and its displacements exactly
+                         "same_verdict": float(np.mean((rr["stable"] == res["stable"]) & (rr["success"] == res["success"]))),
+                         "same_displacement": bool(np.array_equal(rr["displacement"], res["displacement"], equal_nan=True))})
 
     k = min(args.cpu_grasps, n)
     # MuJoCo C steps on the host; Newton's model and state stay on the benchmark's device (a GPU
@@ -78,14 +95,33 @@ def bench_hand(name, args, device, tmp):
     cpu_s = (time.perf_counter() - t) / k
     # steps each world runs: all six pushes in sequence mode, one push per world in parallel mode
     steps = cfg.close_steps + (len(cfg.directions) if args.mode == "sequence" else 1) * cfg.push_steps
-    worlds = v.worlds
     return {"hand": name, "grasps": n, "worlds": worlds, "mode": args.mode, "build_s": build_s, "warmup_s": warm_s,
             "batch_s": batch_s, "grasps_per_s": n / batch_s,
             "world_substeps_per_s": worlds * steps * cfg.substeps / batch_s,
             "cpu_s_per_grasp": cpu_s, "cpu_grasps_per_s": 1.0 / cpu_s, "speedup": (n / batch_s) * cpu_s,
             "stable": int(res["stable"].sum()), "functional": int(res["functional"].sum()), "success": int(res["success"].sum()),
             "stable_agreement_with_cpu": float(np.mean(np.array(ref_stable) == res["stable"][:k])) if k else None,
-            "median_penetration_mm": float(np.median(res["penetration"]) * 1000)}
+            "median_penetration_mm": float(np.median(res["penetration"]) * 1000),
+            "overflow": int((res["overflow"] != 0).sum()), "settings": base, "variants": variants, "profile": profile}
+
+
+def step_profile(v, steps, device):
+    """GPU kernel time of ``steps`` simulation steps launched one by one (no graph) after a timed batch:
+    per step in total, the collision pipeline's share, and the 15 costliest kernels."""
+    import warp as wp
+
+    wp.synchronize_device(device)
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+    for _ in range(steps):
+        v._step()
+    wp.synchronize_device(device)
+    results = wp.timing_end()
+    agg = {}
+    for r in results:
+        agg[r.name] = agg.get(r.name, 0.0) + r.elapsed / steps
+    total = sum(agg.values())
+    return {"steps": steps, "kernels_ms_per_step": total, "launches_per_step": len(results) / steps,
+            "top": sorted(agg.items(), key=lambda kv: -kv[1])[:15]}
 
 
 def main():
@@ -97,6 +133,10 @@ def main():
     ap.add_argument("--mode", choices=["sequence", "parallel"], default="sequence")
     ap.add_argument("--cpu-grasps", type=int, default=8, help="grasps the per-grasp CPU MuJoCo reference is timed on")
     ap.add_argument("--adapt-iterations", type=int, default=100)
+    ap.add_argument("--verify", default=None, help="JSON VerifyConfig settings over the defaults, for every row")
+    ap.add_argument("--variants", default=None, help="JSON list of settings over --verify: each verifies the same grasps "
+                    "after the first configuration, timed the same way, with the share of verdicts it shares")
+    ap.add_argument("--profile", type=int, default=0, help="kernel-time profile of this many steps after the timed batch (GPU)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
 
@@ -119,6 +159,17 @@ def main():
         print(f"{r['hand']:8s} {r['grasps']:7d} {r['batch_s']:8.2f} {r['grasps_per_s']:9.1f} {r['world_substeps_per_s'] / 1e6:11.3f} "
               f"{r['cpu_s_per_grasp']:11.3f} {r['cpu_grasps_per_s']:12.2f} {r['speedup']:7.1f}x {r['stable']:7d} {r['success']:7d} {agree:>6s}")
     print("speedup = batched grasps/s over one CPU MuJoCo process's grasps/s (one core)")
+    for r in rows:
+        if r["overflow"]:
+            print(f"{r['hand']}: {r['overflow']} grasps overflowed a capacity (counted as failures)")
+        for x in r["variants"]:
+            print(f"{r['hand']:8s} {json.dumps(x['settings'])}: {x['batch_s']:.2f} s, {x['grasps_per_s']:.1f} grasps/s "
+                  f"({x['grasps_per_s'] / r['grasps_per_s']:.3f}x), stable {x['stable']}, success {x['success']}, "
+                  f"overflow {x['overflow']}, same verdicts {x['same_verdict']:.4f}, same displacements {x['same_displacement']}")
+        if r["profile"]:
+            p = r["profile"]
+            print(f"{r['hand']} profile ({p['steps']} steps, no graph): {p['kernels_ms_per_step']:.3f} ms of kernels, "
+                  f"{p['launches_per_step']:.0f} launches per step; " + ", ".join(f"{k} {t:.3f}" for k, t in p["top"]))
     if args.out:
         with open(args.out, "w") as f:
             json.dump(info, f, indent=1)

@@ -200,7 +200,15 @@ class VerifyConfig:
     impratio: float = setting(20.0, min=0, min_exclusive=True, cli=False,
                               help="MuJoCo frictional-to-normal impedance ratio (1 lets held objects slip)")
     integrator: Integrator = setting(Integrator.IMPLICITFAST, choices=Integrator, cli=False, help="MuJoCo integrator")
-    contacts_per_world: int = setting(128, min=1, cli=False, help="contact slots per world")
+    # The capacities size buffers that every substep's kernels run over; what a world actually holds is far
+    # less (benchmarks/NOTES_verify.md, "Capacities"). A world that overflows one is never judged a success.
+    contacts_per_world: int = setting(128, min=1, cli=False, help="MuJoCo Warp's contact slots per world (nconmax; one "
+                                      "buffer shared by the batch's worlds)")
+    constraints_per_world: int | None = setting(None, min=1, cli=False, help="MuJoCo Warp's constraint rows per world "
+                                                "(njmax; none: 4 x contacts_per_world)")
+    pipeline_contacts_per_world: int | None = setting(None, min=1, cli=False, help="Newton collision pipeline's contact "
+                                                      "slots per world (one buffer shared by the batch's worlds; none: "
+                                                      "Newton's own estimate)")
     multiccd: bool = setting(False, cli=False, help="MuJoCo's own contacts (mujoco_cpu, mujoco_warp): several contacts per "
                              "convex pair (MuJoCo's multiccd) instead of one")
     region_samples: int = setting(1024, min=1, cli=False, help="surface samples per region for the proximity checks")
@@ -365,6 +373,32 @@ def _region_samples(asset, n: int, seed: int):
 # a padding world (a batch shorter than the model) holds the hand this far from its object: no contact, no cost
 PAD_DISTANCE = 10.0
 
+# The solver's overflow bits that mean a world's contacts or constraint rows did not fit (mujoco_warp's
+# OverflowType and Newton's OverflowBits); its ITERATIONS / LS_ITERATIONS bits (an unconverged solve) do not count
+_CAPACITY_BITS = ("NEFC", "NJMAX_NNZ", "BROADPHASE", "NARROWPHASE", "NVMAX", "CONTACT_PIPELINE", "SOLVER_NCONMAX")
+
+
+def _overflow_flags() -> dict[str, int]:
+    import mujoco_warp as mjw
+    import newton
+
+    flags = {f.name: int(f) for f in mjw.OverflowType}
+    flags.update({f.name: int(f) for f in newton.solvers.SolverMuJoCo.OverflowBits})
+    return {k: flags[k] for k in _CAPACITY_BITS if k in flags}
+
+
+def capacity_overflow_bits() -> int:
+    """The per-world overflow bits a verification run counts as a capacity overflow."""
+    bits = 0
+    for v in _overflow_flags().values():
+        bits |= v
+    return bits
+
+
+def overflow_names(bits: int) -> str:
+    """``bits`` (:func:`capacity_overflow_bits`) as lower-case buffer names joined by '+' (``nefc+contact_pipeline``)."""
+    return "+".join(k.lower() for k, v in _overflow_flags().items() if bits & v) or f"bits_{bits}"
+
 
 class MixedVerifier:
     """A batched Newton verification model for one hand and a fixed number of grasps, each world
@@ -448,7 +482,7 @@ class MixedVerifier:
             m, use_mujoco_contacts=own, use_mujoco_cpu=cpu, solver="newton", integrator=cfg.integrator.value, cone=cfg.cone.value,
             iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, impratio=cfg.impratio,
             nconmax=cfg.contacts_per_world,
-            njmax=4 * cfg.contacts_per_world, **({"enable_multiccd": True} if cfg.multiccd else {}))
+            njmax=cfg.constraints_per_world or 4 * cfg.contacts_per_world, **({"enable_multiccd": True} if cfg.multiccd else {}))
         opt = getattr(getattr(self.solver, "mjw_model", None), "opt", None)
         if opt is not None and hasattr(opt, "warn_overflow"):  # an unconverged line search is not an error here
             try:
@@ -457,8 +491,17 @@ class MixedVerifier:
                 opt.warn_overflow &= ~int(mjw.OverflowType.LS_ITERATIONS)
             except (ImportError, AttributeError, TypeError):
                 pass
-        self.pipeline = None if own else newton.CollisionPipeline(m, deterministic=True)
+        self.pipeline = None if own else newton.CollisionPipeline(
+            m, deterministic=True, **({"rigid_contact_max": self.worlds * cfg.pipeline_contacts_per_world}
+                                      if cfg.pipeline_contacts_per_world else {}))
         self.contacts = None if own else self.pipeline.contacts()
+        # (world,) the capacity overflows seen during a batch (CAPACITY_OVERFLOW bits; MuJoCo Warp only)
+        self._observables = None if cpu else self.solver.observables({newton.solvers.SolverMuJoCo.ObservableKind.OVERFLOW})
+        self._overflow = wp.zeros(self.worlds, dtype=wp.int32, device=self.device)
+        self._capacity_bits = capacity_overflow_bits()
+        # a full collision-pipeline buffer counts as an overflow (some writers stop counting at the capacity)
+        self._pipeline_full = (wp.zeros(1, dtype=wp.int32, device=self.device), 1, 0) if self.contacts is None else (
+            self.contacts.rigid_contact_count, int(self.contacts.rigid_contact_max), _overflow_flags()["CONTACT_PIPELINE"])
         self.states = [m.state(), m.state()]
         self.scratch = m.state()
         self.control = m.control()
@@ -616,6 +659,7 @@ class MixedVerifier:
     # ---------------------------------------------------------------- stepping
     def _step(self):
         from .kernels.proximity import push_forces
+        from .kernels.verify_worlds import accumulate_overflow
 
         s = self.states
         if self.pipeline is not None:
@@ -624,7 +668,9 @@ class MixedVerifier:
         for i in range(n):
             src, dst = s[i % 2], s[(i + 1) % 2]
             push_forces(self.tables.bodies_per_world, self.tables.object_body, self.force, src.body_f)
-            self.solver.step(src, dst, self.control, self.contacts, self.cfg.dt / n)
+            self.solver.step(src, dst, self.control, self.contacts, self.cfg.dt / n, observables=self._observables)
+            if self._observables is not None:
+                accumulate_overflow(self._capacity_bits, self._observables.overflow, self._overflow, *self._pipeline_full)
         if n % 2:
             s[0].assign(s[1])
 
@@ -725,6 +771,7 @@ class MixedVerifier:
         if warm is not None:
             warm.zero_()
         self.force.zero_()
+        self._overflow.zero_()
 
         rec_worlds = sorted({int(i) * rep for i in (record or [])})
         frames = {w: [] for w in rec_worlds}
@@ -776,6 +823,7 @@ class MixedVerifier:
             finger_d, pen, opening = finger_d[idx], pen[idx], opening[idx]
             grasp_finger_d, closing_disp = grasp_finger_d[idx], closing_disp[idx]
         out = self._judge(self.grasp_object[:n], disp[:n], rot[:n], pen[:n], finger_d[:n], avoid_d[:n])
+        out.update(self._overflowed(out))
         if cfg.second_opinion and cfg.backend != Backend.MUJOCO_CPU:
             out.update(self._second_opinion(out, root_pos[:n], root_quat[:n], q[:n]))
         # not saved in results files: where a grasp was lost (benchmarks/eval_grasps.py reports them)
@@ -790,6 +838,23 @@ class MixedVerifier:
         if rec_worlds:
             out["recordings"] = {w // rep: self._recording(np.array(frames[w]), rp[w], rq[w]) for w in rec_worlds}
         return out
+
+    def _overflowed(self, out) -> dict:
+        """The grasps of ``out`` whose simulation overflowed a capacity (contacts or constraint rows dropped):
+        ``overflow`` (n,) int32, the ``CAPACITY_OVERFLOW`` bits of the grasp's worlds; such a grasp is neither
+        stable nor a success, its failure naming the buffers (raise ``verify.contacts_per_world`` and the like)."""
+        n = len(out["success"])
+        bits = self._overflow.numpy().reshape(-1, self.rep)
+        bits = np.bitwise_or.reduce(bits, axis=1)[:n].astype(np.int32)
+        res = {"overflow": bits}
+        if bits.any():
+            bad = bits != 0
+            failure = [str(f) for f in out["failure"]]
+            for i in np.nonzero(bad)[0].tolist():
+                failure[i] = "overflow:" + overflow_names(int(bits[i]))
+            res.update(stable=np.asarray(out["stable"], bool) & ~bad, success=np.asarray(out["success"], bool) & ~bad,
+                       failure=failure_array(failure))
+        return res
 
     def _second_opinion(self, out, root_pos, root_quat, q) -> dict:
         """The grasps of ``out`` (this batch's verdicts) that succeed, re-simulated one at a time in MuJoCo C

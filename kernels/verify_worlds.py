@@ -132,3 +132,31 @@ def world_group_depth(mesh_ids, geoms: dict, samples: dict, world_object, bodies
               inputs=[mesh_ids, world_object, geoms["body"], geoms["kind"], geoms["pose"], geoms["size"], geoms["group"],
                       bodies_per_world, object_body, body_q], outputs=[depth], device=dev)
     return np.maximum(np.maximum(-inside.numpy()[:, surface_set, :G], depth.numpy()[:, :G]), 0.0)
+
+
+@wp.kernel(enable_backward=False)
+def _accumulate_overflow(
+    # Model:
+    mask: int,  # the bits that count (capacity overflows)
+    contact_max: int,  # the collision pipeline's contact capacity (all worlds)
+    full_bit: int,  # the bit that says the collision pipeline's buffer filled up
+    # Data in:
+    step_overflow: wp.array(dtype=wp.int32),  # (world,) the solver's overflow bits of the latest step
+    contact_count: wp.array(dtype=wp.int32),  # (1,) contacts the collision pipeline wrote
+    # Data out:
+    overflow: wp.array(dtype=wp.int32),  # (world,) every bit seen since it was zeroed
+):
+    w = wp.tid()
+    bits = step_overflow[w] & mask
+    if contact_count[0] >= contact_max:  # some of its writers stop counting at the capacity: full may mean dropped
+        bits = bits | full_bit
+    overflow[w] = overflow[w] | bits
+
+
+def accumulate_overflow(mask: int, step_overflow, overflow, contact_count, contact_max: int, full_bit: int):
+    """OR the ``mask`` bits of one step's per-world overflow bitmask (the solver's ``OVERFLOW`` observable)
+    into ``overflow``, so that a batch's whole run can be read once at its end (graph-capturable), and
+    ``full_bit`` in every world once ``contact_count`` (a collision pipeline's, all worlds) reaches
+    ``contact_max``."""
+    wp.launch(_accumulate_overflow, dim=overflow.shape[0], inputs=[mask, contact_max, full_bit, step_overflow, contact_count],
+              outputs=[overflow], device=overflow.device)

@@ -242,6 +242,34 @@ def test_result_of_a_grasp_does_not_depend_on_its_batch(hands, exported, bar, de
     assert (len(replays) == 0) if on_cpu else (len(replays) >= steps)
 
 
+def test_capacities_that_hold_every_contact_change_nothing_and_an_overflow_is_never_a_success(hands, exported, bar, device,
+                                                                                              on_cpu):
+    """The contact and constraint capacities (verify.contacts_per_world, constraints_per_world,
+    pipeline_contacts_per_world) size buffers, not physics: smaller ones that still hold every contact give
+    the same results; a world whose contacts or rows did not fit is flagged and fails, naming the buffer."""
+    from cordex_warp.verify import Verifier, VerifyConfig, capacity_overflow_bits
+
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    run = lambda **kw: Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 3, VerifyConfig(**SHORT, **kw),  # noqa: E731
+                                device).run(rp, rq, q)
+    default = run()
+    assert default["stable"].tolist() == [True, False, False] and not default["overflow"].any()
+    small = run(pipeline_contacts_per_world=24, contacts_per_world=24, constraints_per_world=96)
+    assert not small["overflow"].any()
+    assert_same_results({k: small[k] for k in ("displacement", "rotation", "stable", "success", "failure")},
+                        {k: default[k] for k in ("displacement", "rotation", "stable", "success", "failure")}, on_cpu)
+    # the held bar's contacts (a dozen or so) do not fit in 2 slots and 6 rows: its world overflows and fails
+    tiny = run(contacts_per_world=2, constraints_per_world=6)
+    assert tiny["overflow"][0] != 0 and (tiny["overflow"][0] & ~capacity_overflow_bits()) == 0
+    assert not tiny["stable"][0] and not tiny["success"][0]
+    assert tiny["failure"][0].startswith("overflow:") and "nefc" in tiny["failure"][0], tiny["failure"][0]
+    # the collision pipeline's buffer is shared by the batch: when it overflows, every world is flagged
+    shared = run(pipeline_contacts_per_world=1)
+    assert (shared["overflow"] != 0).all() and not shared["success"].any()
+    assert all("contact_pipeline" in f for f in shared["failure"]), shared["failure"]
+
+
 def test_functional_and_avoidance_regions_are_judged(hands, exported, bar, device, on_cpu):
     from cordex_warp.verify import Verifier, VerifyConfig
 
