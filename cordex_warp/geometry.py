@@ -81,6 +81,9 @@ def object_mesh(asset, device=None, winding_number: bool = True) -> wp.Mesh:
                    support_winding_number=winding_number)
 
 
+BOX_SLACK = 1.0e-6  # metres: the bounding boxes' margin over the float32 vertices
+
+
 @dataclass
 class ObjectBatch:
     """Several objects on one device, for kernels batched over (grasp, object)."""
@@ -92,6 +95,8 @@ class ObjectBatch:
     samples: wp.array  # (O, S) vec3, object frame
     sample_normals: wp.array  # (O, S) vec3
     radius: np.ndarray  # (O,) bounding radius about the origin
+    box_lo: wp.array  # (O,) vec3: each mesh's axis-aligned bounding box, object frame (a sliver larger than its vertices')
+    box_hi: wp.array
     vertices: list  # host copies, for references and metrics
     faces: list
 
@@ -118,5 +123,10 @@ class ObjectBatch:
             mesh_ids=wp.array(np.array([m.id for m in meshes], np.uint64), dtype=wp.uint64, device=device),
             samples=wp.array(np.stack(samples).astype(np.float32), dtype=wp.vec3, device=device),
             sample_normals=wp.array(np.stack(normals).astype(np.float32), dtype=wp.vec3, device=device),
-            radius=np.array(radius), vertices=[np.asarray(a.vertices) for a in assets], faces=[np.asarray(a.faces) for a in assets],
+            radius=np.array(radius),
+            box_lo=wp.array(np.array([np.asarray(m.points.numpy(), np.float64).min(0) - BOX_SLACK for m in meshes], np.float32),
+                            dtype=wp.vec3, device=device),
+            box_hi=wp.array(np.array([np.asarray(m.points.numpy(), np.float64).max(0) + BOX_SLACK for m in meshes], np.float32),
+                            dtype=wp.vec3, device=device),
+            vertices=[np.asarray(a.vertices) for a in assets], faces=[np.asarray(a.faces) for a in assets],
         )

@@ -308,10 +308,19 @@ ANCHOR_TOL = 2.0e-6  # metres: float32 round-off allowance of the anchored bound
 NO_ANCHOR = wp.vec4(FAR_ANCHOR, FAR_ANCHOR, FAR_ANCHOR, 0.0)  # an anchor not yet set
 
 
+@wp.func
+def box_distance(lo: wp.vec3, hi: wp.vec3, x: wp.vec3):
+    """Distance from ``x`` to the axis-aligned box [lo, hi] (0 inside it)."""
+    e = wp.max(wp.max(lo - x, x - hi), wp.vec3(0.0, 0.0, 0.0))
+    return wp.length(e)
+
+
 @wp.kernel(enable_backward=False)
 def _sphere_inside(
     # Model:
     mesh_ids: wp.array(dtype=wp.uint64),
+    box_lo: wp.array(dtype=wp.vec3),  # (object,) bounding boxes, object frame
+    box_hi: wp.array(dtype=wp.vec3),
     sphere_start: int,
     point_radius: wp.array(dtype=float),
     # Data in:
@@ -342,6 +351,8 @@ def _sphere_inside(
         s = -1.0
     elif lo >= 0.0 and hi < r:
         s = 1.0
+    elif box_distance(box_lo[grasp_object[n]], box_hi[grasp_object[n]], x) >= r + ANCHOR_TOL:
+        s = 0.0  # outside the object's bounding box by more than the radius: sd(x) >= that distance >= r
     else:
         sd = signed_distance(mesh_ids[grasp_object[n]], x)
         sphere_anchor[n, i] = wp.vec4(x[0], x[1], x[2], sd)
@@ -869,7 +880,7 @@ def _penetration(m: EnergyModel, d: EnergyData, fk: FKData, link_det, point_det,
               outputs=[d.terms], device=dev)
     if m.num_spheres:
         wp.launch(_sphere_inside, dim=(n, m.num_spheres),
-                  inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, point_det],
+                  inputs=[o.mesh_ids, o.box_lo, o.box_hi, m.sphere_start, m.hand.point_radius, d.grasp_object, point_det],
                   outputs=[sphere_anchor, sphere_sign], device=dev, record_tape=False)  # no adjoint: its inputs are detached
         wp.launch(_hand_in_object_terms, dim=(n, m.num_spheres),
                   inputs=[o.mesh_ids, m.sphere_start, m.hand.point_radius, d.grasp_object, fk.point_pos, sphere_sign, term],

@@ -130,9 +130,42 @@ def test_anchored_inside_test_answers_as_querying_every_sphere(hands, name, cate
     assert queried < 0.25 * total  # 2 mm / 0.02 rad steps: most spheres decided by their anchors
     forget_anchors(walk)
     grasp_energy(ad.model, walk)
-    for anchors in (walk.sphere_anchor, walk.pre_sphere_anchor):  # forgotten: every sphere queried again
-        assert (anchors.numpy()[..., 0] < 1e3).all()
+    m = ad.model
+    r = m.hand.point_radius.numpy()[m.sphere_start:m.sphere_start + m.num_spheres]
+    lo, hi = ad.objects.box_lo.numpy()[0], ad.objects.box_hi.numpy()[0]
+    for anchors, pos in ((walk.sphere_anchor, walk.point_pos_detached), (walk.pre_sphere_anchor, walk.pre_point_detached)):
+        # forgotten: every sphere queried again, but those farther than their radius outside the object's bounding box
+        x = pos.numpy()[:, m.sphere_start:m.sphere_start + m.num_spheres]
+        gap = np.linalg.norm(np.maximum(np.maximum(lo - x, x - hi), 0), axis=-1) - r  # outside the box by the radius
+        queried = anchors.numpy()[..., 0] < 1e3
+        assert queried[gap < 0].all() and (gap[~queried] > 0).all() and 0 < queried.sum() < queried.size
     np.testing.assert_allclose(walk.terms.numpy(), fresh.terms.numpy(), rtol=1e-5, atol=1e-9)
+
+
+@pytest.mark.parametrize("name,category", [("inspire", "drill"), ("shadow", "stapler")])
+def test_keypoint_sphere_inside_test_against_trimesh(hands, name, category, device):
+    """Each keypoint sphere's answer (clear of the object, centre inside, outside but overlapping) on fresh
+    evaluations, where the bounding box, then the winding-number query decide, against trimesh's signed
+    distance (containment and closest point), at the start pose and pulled into the object."""
+    obj_asset = generate_object(category, 0, 0)
+    mesh = trimesh.Trimesh(obj_asset.vertices, obj_asset.faces, process=False)
+    ad = Adapter(hands[name], [obj_asset], [from_regions(obj_asset)], device, AdaptConfig(num_samples=256, seed=4))
+    m = ad.model
+    r = m.hand.point_radius.numpy()[m.sphere_start:m.sphere_start + m.num_spheres].astype(np.float64)
+    answers = set()
+    for shrink in (1.0, 0.8):
+        obj, rp, rq, q, hs, osel = _state(ad, 8, shrink=shrink)
+        d = energy_data(m, obj, rp, rq, q, hs, osel, requires_grad=False)
+        grasp_energy(m, d)
+        got = d.sphere_sign.numpy()[:, :m.num_spheres].copy()
+        x = d.point_pos_detached.numpy()[:, m.sphere_start:m.sphere_start + m.num_spheres].reshape(-1, 3).astype(np.float64)
+        _, dist, _ = trimesh.proximity.closest_point(mesh, x)
+        sd = np.where(mesh.contains(x), -dist, dist).reshape(got.shape)
+        want = np.where(r - sd > 0, np.sign(sd), 0.0)
+        sure = (np.abs(sd) > 1e-5) & (np.abs(sd - r) > 1e-5)  # not on the surface or at a sphere's radius
+        np.testing.assert_array_equal(got[sure], want[sure])
+        answers |= set(np.unique(got[sure]).tolist())
+    assert answers == {-1.0, 0.0, 1.0}
 
 
 def test_squeeze_term_alone_matches_torch_reference_with_the_palm_reacting(hands, drill, device):
