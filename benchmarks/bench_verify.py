@@ -86,7 +86,7 @@ def bench_hand(name, args, device, tmp):
     k = min(args.cpu_grasps, n)
     # MuJoCo C steps on the host; Newton's model and state stay on the benchmark's device (a GPU
     # machine's Warp may have no CPU compiler), which adds a small host-device copy per step
-    ref = Verifier(hand, hand_usd, obj_usd, asset, 1, VerifyConfig(mode="sequence", backend="mujoco_cpu"), device)
+    ref = Verifier(hand, hand_usd, obj_usd, asset, 1, VerifyConfig(**{**base, "mode": "sequence", "backend": "mujoco_cpu"}), device)
     ref.run(rp[n:n + 1], rq[n:n + 1], q[n:n + 1])  # warm-up
     t = time.perf_counter()
     ref_stable = []
@@ -94,8 +94,8 @@ def bench_hand(name, args, device, tmp):
         ref_stable.append(bool(ref.run(rp[n + i:n + i + 1], rq[n + i:n + i + 1], q[n + i:n + i + 1])["stable"][0]))
     cpu_s = (time.perf_counter() - t) / k
     # steps each world runs: all six pushes in sequence mode, one push per world in parallel mode
-    steps = cfg.close_steps + (len(cfg.directions) if args.mode == "sequence" else 1) * cfg.push_steps
-    return {"hand": name, "grasps": n, "worlds": worlds, "mode": args.mode, "build_s": build_s, "warmup_s": warm_s,
+    steps = cfg.close_steps + (len(cfg.directions) if cfg.mode == "sequence" else 1) * cfg.push_steps
+    return {"hand": name, "grasps": n, "worlds": worlds, "mode": str(cfg.mode), "build_s": build_s, "warmup_s": warm_s,
             "batch_s": batch_s, "grasps_per_s": n / batch_s,
             "world_substeps_per_s": worlds * steps * cfg.substeps / batch_s,
             "cpu_s_per_grasp": cpu_s, "cpu_grasps_per_s": 1.0 / cpu_s, "speedup": (n / batch_s) * cpu_s,
@@ -107,7 +107,7 @@ def bench_hand(name, args, device, tmp):
 
 def step_profile(v, steps, device):
     """GPU kernel time of ``steps`` simulation steps launched one by one (no graph) after a timed batch:
-    per step in total, the collision pipeline's share, and the 15 costliest kernels."""
+    per step in total, the launches per step, and the 15 costliest kernels."""
     import warp as wp
 
     wp.synchronize_device(device)

@@ -250,7 +250,8 @@ def run_cmd(out, seed, categories, hands, sets, restart, from_stage, device, exe
             lines.append(f"  verify {a['hand']:8s} {v['success']}/{v['grasps']} succeed (stable {v['stable']}, functional "
                          f"{v['functional']}, avoidance contact {v['avoid_contact']}"
                          + (f", {v['ejected']} ejected" if v["ejected"] else "")
-                         + (f", {v['second_opinion_rejected']} not held in MuJoCo C" if v.get("second_opinion_rejected") else "") + ")")
+                         + (f", {v['second_opinion_rejected']} not held in MuJoCo C" if v.get("second_opinion_rejected") else "")
+                         + (f", {v['overflowed']} overflowed a contact buffer" if v.get("overflowed") else "") + ")")
         if "scenes" in a:
             lines.append(f"  scenes {a['hand']:8s} {a['scenes']} (best verified grasp of {a['scenes_verified']}); viewer {a['view']}")
     if "render" in summary:
@@ -691,6 +692,9 @@ def verify_cmd(grasps, out, sets, device, hand, record, clamp, restart, executor
         lines.append(f"  {describe_ejections(s['ejected'], s['ejection_bound_m'])}")
     if s.get("second_opinion_rejected"):
         lines.append(f"  {s['second_opinion_rejected']} grasps the batch held failed the second opinion (not held in MuJoCo C)")
+    if s.get("overflowed"):
+        lines.append(f"  {s['overflowed']} grasps failed because their simulation overflowed a contact or constraint buffer "
+                     "(raise verify.contacts_per_world, constraints_per_world or pipeline_contacts_per_world with --set)")
     if s["resumed"]:
         lines.append(f"  {s['resumed']} grasps taken from an earlier, interrupted run")
     lines += [f"  recording: {r}" for r in s["recordings"]]

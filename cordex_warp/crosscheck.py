@@ -126,10 +126,14 @@ def _moved(disp, rot, cfg, bound) -> dict:
 
 def _reason(b: dict, r: dict, cfg, bound) -> str:
     """A short reason for a disagreement on ``stable`` between the batched results ``b`` and MuJoCo C ``r``
-    (each: stable, displacement m and rotation deg per direction)."""
+    (each: stable, displacement m and rotation deg per direction; ``b`` may name its failure)."""
+    from .verify import OVERFLOW_PREFIX
+
     dirs = list(cfg.directions)
     mb, mr = _moved(b["displacement"], b["rotation"], cfg, bound), _moved(r["displacement"], r["rotation"], cfg, bound)
     b_says = not (mb["slid"].any() or mb["turned"].any())
+    if str(b.get("failure", "")).startswith(OVERFLOW_PREFIX):
+        return f"the batched simulation overflowed a buffer ({b['failure']}): judged unstable whatever it moved"
     if bool(b["stable"]) != b_says:
         return f"the results' stable flag ({bool(b['stable'])}) does not match their own displacements (edited or other results?)"
     loose, held = (mb, mr) if not b["stable"] else (mr, mb)
@@ -287,7 +291,8 @@ def crosscheck(results_path: str, grasps_path: str | None = None, *, sample: int
         per_grasp.append(row)
         if b_stable[j] != r_stable[j] or b_success[j] != r_success[j]:
             if b_stable[j] != r_stable[j]:
-                why = _reason({"stable": b_stable[j], "displacement": arr["displacement"][r], "rotation": arr["rotation"][r]},
+                why = _reason({"stable": b_stable[j], "displacement": arr["displacement"][r], "rotation": arr["rotation"][r],
+                               "failure": row["batched_failure"]},
                               {"stable": r_stable[j], "displacement": r_disp[j], "rotation": r_rot[j]}, protocol, bound)
             else:
                 why = (f"stable in both; the results' success ({bool(b_success[j])}) does not follow from their own "

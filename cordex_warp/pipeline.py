@@ -389,7 +389,8 @@ def _summarise(run: RunDir, s: RunSettings, results: dict, summary: dict) -> dic
             if "verify" in results:
                 vs = [v for key, v in results["verify"].summaries.items() if key.startswith(f"{h}/")]
                 row["verify"] = {k: int(sum(v.get(k, 0) for v in vs))
-                                 for k in ("grasps", "stable", "functional", "avoid_contact", "success", "ejected", "second_opinion_rejected")}
+                                 for k in ("grasps", "stable", "functional", "avoid_contact", "success", "ejected", "second_opinion_rejected",
+                                           "overflowed")}
             if "scenes" in results:
                 sc = results["scenes"].summaries[h]
                 row["scenes"] = len(sc["objects"])

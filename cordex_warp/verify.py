@@ -372,10 +372,13 @@ def _region_samples(asset, n: int, seed: int):
 
 # a padding world (a batch shorter than the model) holds the hand this far from its object: no contact, no cost
 PAD_DISTANCE = 10.0
+OVERFLOW_PREFIX = "overflow:"  # the failure of a grasp whose simulation overflowed a capacity
 
 # The solver's overflow bits that mean a world's contacts or constraint rows did not fit (mujoco_warp's
 # OverflowType and Newton's OverflowBits); its ITERATIONS / LS_ITERATIONS bits (an unconverged solve) do not count
-_CAPACITY_BITS = ("NEFC", "NJMAX_NNZ", "BROADPHASE", "NARROWPHASE", "NVMAX", "CONTACT_PIPELINE", "SOLVER_NCONMAX")
+# (CCD: a convex pair past MuJoCo's CCD slots is skipped, its contacts never written)
+_CAPACITY_BITS = ("NEFC", "NJMAX_NNZ", "BROADPHASE", "NARROWPHASE", "CCD", "HFIELD", "NVMAX", "CONTACT_PIPELINE",
+                  "SOLVER_NCONMAX")
 
 
 def _overflow_flags() -> dict[str, int]:
@@ -410,7 +413,9 @@ class MixedVerifier:
     own), and the region and surface samples and mesh of that object answer its functional,
     avoidance and penetration checks. Worlds never interact: a grasp's results are the same whatever
     the other worlds hold, bit for bit on the CPU (``tests/test_verify.py`` checks this against
-    single-object batches). Consecutive worlds of one object are one replication of a model of the
+    single-object batches), with one exception: the contact buffers are shared by the batch's worlds, so
+    when one of them overflows (which world lost contacts cannot be told) every world's grasp fails
+    (``overflow``). Consecutive worlds of one object are one replication of a model of the
     hand and that object (a batch of one object is one replication, and verifies as before, bit for bit).
 
     Build once, call :meth:`run` for every batch of up to ``num_grasps`` grasps; a shorter batch
@@ -851,7 +856,7 @@ class MixedVerifier:
             bad = bits != 0
             failure = [str(f) for f in out["failure"]]
             for i in np.nonzero(bad)[0].tolist():
-                failure[i] = "overflow:" + overflow_names(int(bits[i]))
+                failure[i] = OVERFLOW_PREFIX + overflow_names(int(bits[i]))
             res.update(stable=np.asarray(out["stable"], bool) & ~bad, success=np.asarray(out["success"], bool) & ~bad,
                        failure=failure_array(failure))
         return res
@@ -1076,7 +1081,8 @@ class VerifyResults:
         a = self.arrays
         return {"grasps": len(self), "stable": int(a["stable"].sum()), "functional": int(a["functional"].sum()),
                 "avoid_contact": int(a["avoid_contact"].sum()), "success": int(a["success"].sum()), "ejected": int(a["ejected"].sum()),
-                "second_opinion_rejected": int((a["second_opinion"] == OPINION_REJECTED).sum())}
+                "second_opinion_rejected": int((a["second_opinion"] == OPINION_REJECTED).sum()),
+                "overflowed": int(np.char.startswith(np.asarray(a["failure"]).astype(str), OVERFLOW_PREFIX).sum())}
 
 
 def _resolve_hand(meta: dict, hand_arg: str | None, grasps_path: str):

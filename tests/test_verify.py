@@ -268,6 +268,13 @@ def test_capacities_that_hold_every_contact_change_nothing_and_an_overflow_is_ne
     shared = run(pipeline_contacts_per_world=1)
     assert (shared["overflow"] != 0).all() and not shared["success"].any()
     assert all("contact_pipeline" in f for f in shared["failure"]), shared["failure"]
+    # a cross-check names the overflow as the reason the batch called the grasp unstable
+    from cordex_warp.crosscheck import _reason
+
+    why = _reason({"stable": False, "displacement": default["displacement"][0], "rotation": default["rotation"][0],
+                   "failure": tiny["failure"][0]}, {"stable": True, "displacement": default["displacement"][0],
+                                                    "rotation": default["rotation"][0]}, VerifyConfig(**SHORT), np.full(6, 1.0))
+    assert "overflowed" in why, why
 
 
 def test_functional_and_avoidance_regions_are_judged(hands, exported, bar, device, on_cpu):
