@@ -129,11 +129,11 @@ def _reason(b: dict, r: dict, cfg, bound) -> str:
     (each: stable, displacement m and rotation deg per direction; ``b`` may name its failure)."""
     from .verify import OVERFLOW_PREFIX
 
+    if str(b.get("failure", "")).startswith(OVERFLOW_PREFIX):
+        return f"the batched simulation overflowed a buffer ({b['failure']}): judged unstable whatever it moved"
     dirs = list(cfg.directions)
     mb, mr = _moved(b["displacement"], b["rotation"], cfg, bound), _moved(r["displacement"], r["rotation"], cfg, bound)
     b_says = not (mb["slid"].any() or mb["turned"].any())
-    if str(b.get("failure", "")).startswith(OVERFLOW_PREFIX):
-        return f"the batched simulation overflowed a buffer ({b['failure']}): judged unstable whatever it moved"
     if bool(b["stable"]) != b_says:
         return f"the results' stable flag ({bool(b['stable'])}) does not match their own displacements (edited or other results?)"
     loose, held = (mb, mr) if not b["stable"] else (mr, mb)

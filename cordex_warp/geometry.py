@@ -111,22 +111,22 @@ class ObjectBatch:
     @staticmethod
     def from_assets(assets, device=None, num_samples: int = 2048, seed: int = 0) -> "ObjectBatch":
         device = wp.get_device(device)
-        meshes, samples, normals, radius = [], [], [], []
+        meshes, samples, normals, radius, box = [], [], [], [], []
         for a in assets:
             meshes.append(object_mesh(a, device))
             p, n, _ = surface_samples(a.vertices, a.faces, num_samples, seed)
             samples.append(p)
             normals.append(n)
             radius.append(float(np.linalg.norm(a.vertices, axis=1).max()))
+            v = np.asarray(a.vertices, np.float32).astype(np.float64)  # the mesh's own (float32) points
+            box.append((v.min(0) - BOX_SLACK, v.max(0) + BOX_SLACK))
+        lo, hi = (np.array([b[k] for b in box], np.float32).reshape(-1, 3) for k in (0, 1))
         return ObjectBatch(
             device=device, names=[a.name for a in assets], meshes=meshes,
             mesh_ids=wp.array(np.array([m.id for m in meshes], np.uint64), dtype=wp.uint64, device=device),
             samples=wp.array(np.stack(samples).astype(np.float32), dtype=wp.vec3, device=device),
             sample_normals=wp.array(np.stack(normals).astype(np.float32), dtype=wp.vec3, device=device),
             radius=np.array(radius),
-            box_lo=wp.array(np.array([np.asarray(m.points.numpy(), np.float64).min(0) - BOX_SLACK for m in meshes], np.float32),
-                            dtype=wp.vec3, device=device),
-            box_hi=wp.array(np.array([np.asarray(m.points.numpy(), np.float64).max(0) + BOX_SLACK for m in meshes], np.float32),
-                            dtype=wp.vec3, device=device),
+            box_lo=wp.array(lo, dtype=wp.vec3, device=device), box_hi=wp.array(hi, dtype=wp.vec3, device=device),
             vertices=[np.asarray(a.vertices) for a in assets], faces=[np.asarray(a.faces) for a in assets],
         )

@@ -500,7 +500,7 @@ class MixedVerifier:
             m, deterministic=True, **({"rigid_contact_max": self.worlds * cfg.pipeline_contacts_per_world}
                                       if cfg.pipeline_contacts_per_world else {}))
         self.contacts = None if own else self.pipeline.contacts()
-        # (world,) the capacity overflows seen during a batch (CAPACITY_OVERFLOW bits; MuJoCo Warp only)
+        # (world,) the capacity overflows seen during a batch (capacity_overflow_bits(); MuJoCo Warp only)
         self._observables = None if cpu else self.solver.observables({newton.solvers.SolverMuJoCo.ObservableKind.OVERFLOW})
         self._overflow = wp.zeros(self.worlds, dtype=wp.int32, device=self.device)
         self._capacity_bits = capacity_overflow_bits()
@@ -846,7 +846,7 @@ class MixedVerifier:
 
     def _overflowed(self, out) -> dict:
         """The grasps of ``out`` whose simulation overflowed a capacity (contacts or constraint rows dropped):
-        ``overflow`` (n,) int32, the ``CAPACITY_OVERFLOW`` bits of the grasp's worlds; such a grasp is neither
+        ``overflow`` (n,) int32, the :func:`capacity_overflow_bits` seen in the grasp's worlds; such a grasp is neither
         stable nor a success, its failure naming the buffers (raise ``verify.contacts_per_world`` and the like)."""
         n = len(out["success"])
         bits = self._overflow.numpy().reshape(-1, self.rep)
