@@ -53,7 +53,7 @@ def bench_hand(name, args, device, tmp):
     export_hand(hand, "usd", hand_usd)
     n = args.grasps
     rp, rq, q = _grasps(hand, asset, 2 * n, args.adapt_iterations, device)
-    base = {"mode": args.mode, **json.loads(args.verify or "{}")}
+    base = {"mode": args.mode, **args.verify}
     cfg = VerifyConfig(**base)
 
     def timed(c):
@@ -74,7 +74,7 @@ def bench_hand(name, args, device, tmp):
     worlds = v.worlds
     del v
     variants = []
-    for extra in json.loads(args.variants or "[]"):  # other settings, the same grasps, one after the other
+    for extra in args.variants:  # other settings, the same grasps, one after the other
         vv, rr, _, _, bs = timed(VerifyConfig(**{**base, **extra}))
         del vv
         variants.append({"settings": extra, "batch_s": bs, "grasps_per_s": n / bs, "success": int(rr["success"].sum()),
@@ -139,6 +139,19 @@ def main():
     ap.add_argument("--profile", type=int, default=0, help="kernel-time profile of this many steps after the timed batch (GPU)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    # the settings checked before any work: one argparse error line (exit 2) for bad JSON or settings
+    from cordex_warp.config import from_dict
+    from cordex_warp.errors import CordexError
+    from cordex_warp.verify import VerifyConfig
+
+    try:
+        args.verify, args.variants = json.loads(args.verify or "{}"), json.loads(args.variants or "[]")
+        if not isinstance(args.verify, dict) or not isinstance(args.variants, list) or not all(isinstance(x, dict) for x in args.variants):
+            raise ValueError("--verify takes a JSON object, --variants a JSON list of objects")
+        for extra in [{}, *args.variants]:
+            from_dict(VerifyConfig, {"mode": args.mode, **args.verify, **extra}, "--verify / --variants")
+    except (ValueError, TypeError, CordexError) as e:
+        ap.error(str(e).splitlines()[0])
 
     from cordex_warp.warp_setup import init_warp
 
