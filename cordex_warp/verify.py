@@ -136,6 +136,11 @@ class Cone(Choice):
     PYRAMIDAL = "pyramidal"
 
 
+class Solver(Choice):
+    NEWTON = "newton"
+    CG = "cg"
+
+
 class Integrator(Choice):
     IMPLICITFAST = "implicitfast"
     IMPLICIT = "implicit"
@@ -194,8 +199,12 @@ class VerifyConfig:
     contact_ke: float = setting(2500.0, min=0, cli=False, help="N/m, shape contact stiffness")
     contact_kd: float = setting(100.0, min=0, cli=False, help="N s/m, shape contact damping")
     contact_gap: float = setting(0.0, min=0, cli=False, help="m, contacts are detected this far before touching")
+    solver: Solver = setting(Solver.NEWTON, choices=Solver, cli=False, help="MuJoCo constraint solver (newton: exact "
+                             "Hessian per iteration; cg: conjugate gradient, cheaper iterations)")
     solver_iterations: int = setting(20, min=1, cli=False, help="MuJoCo solver iterations")
     ls_iterations: int = setting(10, min=1, cli=False, help="MuJoCo line-search iterations")
+    tolerance: float = setting(1e-8, min=0, cli=False, help="MuJoCo solver tolerance (relative cost improvement below "
+                               "which a world's solve stops before solver_iterations; MuJoCo's default 1e-8)")
     cone: Cone = setting(Cone.ELLIPTIC, choices=Cone, cli=False, help="friction cone")
     impratio: float = setting(20.0, min=0, min_exclusive=True, cli=False,
                               help="MuJoCo frictional-to-normal impedance ratio (1 lets held objects slip)")
@@ -484,8 +493,8 @@ class MixedVerifier:
                                                             "are not checked for batches mixing objects); the verify job "
                                                             "batches it so")
         self.solver = newton.solvers.SolverMuJoCo(
-            m, use_mujoco_contacts=own, use_mujoco_cpu=cpu, solver="newton", integrator=cfg.integrator.value, cone=cfg.cone.value,
-            iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, impratio=cfg.impratio,
+            m, use_mujoco_contacts=own, use_mujoco_cpu=cpu, solver=cfg.solver.value, integrator=cfg.integrator.value, cone=cfg.cone.value,
+            iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, tolerance=cfg.tolerance, impratio=cfg.impratio,
             nconmax=cfg.contacts_per_world,
             njmax=cfg.constraints_per_world or 4 * cfg.contacts_per_world, **({"enable_multiccd": True} if cfg.multiccd else {}))
         opt = getattr(getattr(self.solver, "mjw_model", None), "opt", None)

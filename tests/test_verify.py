@@ -277,6 +277,25 @@ def test_capacities_that_hold_every_contact_change_nothing_and_an_overflow_is_ne
     assert "overflowed" in why, why
 
 
+def test_the_solver_settings_reach_mujoco_warp_and_conjugate_gradient_judges_the_bar_alike(hands, exported, bar, device):
+    """verify.solver and verify.tolerance are MuJoCo Warp's options (not only names in a config), and the
+    cheaper-per-iteration conjugate-gradient solve still holds the closed bar and lets the opened and
+    moved-away controls go."""
+    import mujoco
+
+    from cordex_warp.verify import Verifier, VerifyConfig
+
+    h = hands["inspire"]
+    rp, rq, q = _variants(h)
+    v = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 3, VerifyConfig(**SHORT, solver="cg", tolerance=1e-6), device)
+    opt = v.solver.mjw_model.opt
+    assert int(opt.solver) == int(mujoco.mjtSolver.mjSOL_CG)
+    assert np.allclose(opt.tolerance.numpy(), 1e-6)
+    r = v.run(rp, rq, q)
+    assert r["stable"].tolist() == [True, False, False], r["failure"]
+    assert not r["success"][1:].any()
+
+
 def test_functional_and_avoidance_regions_are_judged(hands, exported, bar, device, on_cpu):
     from cordex_warp.verify import Verifier, VerifyConfig
 
