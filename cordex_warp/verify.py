@@ -47,7 +47,7 @@ holds there too: the grasps both simulators accept. Ejected grasps are failures 
 directions), and summaries count and flag them separately, naming the bound. Initial penetration,
 at the grasp pose as given, both ways: the deepest object surface sample inside a hand primitive
 and the deepest point of a hand primitive inside the object (its core points against the object
-mesh, winding-number sign).
+mesh, ray-cast parity sign).
 
 Results file (``.npz``, readable with NumPy alone): ``meta`` (JSON: format "cordex-verify",
 version, protocol, directions, hand, fingers, grasp file and its SHA-256, objects, ``ejection_bound``

@@ -17,7 +17,7 @@ All terms are per grasp, written into ``terms[n, t]`` (see ``TERMS``) and differ
 * ``pen``    object surface samples inside the hand's capsules/boxes (sum of depths) plus hand
   keypoint spheres inside the object (sum of ``r - signed distance`` where positive; the built-in
   hands' spheres include radius-0 points on the palm's face). Inside/outside is decided on
-  detached copies without adjoint (the samples' hit masks; for the spheres the winding-number signed
+  detached copies without adjoint (the samples' hit masks; for the spheres the signed
   distance, queried only where the bound from the sphere's last query (its anchor: the signed distance is
   1-Lipschitz) leaves the answer open), so the backward pass touches only penetrating pairs;
 * ``spen``   sum over sphere pairs of ``max(0, r_i + r_j - |p_i - p_j|)``;
@@ -64,6 +64,10 @@ T_PRIOR, T_STAB, T_AUX, T_JOINT, T_PEN, T_SPEN, T_FC, T_PRE, T_TOUCH, T_SQZ = ra
 GEOM_CAPSULE, GEOM_BOX, GEOM_SPHERE, GEOM_CYLINDER = 0, 1, 2, 3
 GEOM_KINDS = {"capsule": GEOM_CAPSULE, "box": GEOM_BOX, "sphere": GEOM_SPHERE, "cylinder": GEOM_CYLINDER}
 MAX_QUERY = 1.0e3  # metres: closest-point queries always find the surface
+# rays of the inside test (ray-cast parity, majority vote): on every generated category (default and held-out seeds)
+# and the YCB drill scan's raw mesh it gives the winding number's sign at each of 570,000 points within 3 mm of the
+# surface or about 1 mm of a vertex, for a quarter to a third of the winding number's cost per query (CPU; NOTES_adapt.md)
+PARITY_RAYS = 3
 
 
 @wp.func
@@ -95,8 +99,9 @@ def closest_candidate(mesh: wp.uint64, point_pos: wp.array2d(dtype=wp.vec3), n: 
 
 @wp.func
 def signed_distance(mesh: wp.uint64, p: wp.vec3):
-    """Distance to the surface, negative inside (winding-number sign, robust on watertight meshes)."""
-    q = wp.mesh_query_point_sign_winding_number(mesh, p, MAX_QUERY, 2.0, 0.5)
+    """Distance to the surface, negative inside (sign by ray-cast parity, PARITY_RAYS rays voting: exact on
+    watertight meshes, which every object asset is checked to be)."""
+    q = wp.mesh_query_point_sign_parity(mesh, p, MAX_QUERY, PARITY_RAYS, 0.1)
     d = float(0.0)
     if q.result:
         c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
@@ -333,8 +338,8 @@ def _sphere_inside(
     # The signed distance sd is 1-Lipschitz, so the last exact query at the anchor a bounds it here:
     # sd(a) - |x - a| <= sd(x) <= sd(a) + |x - a|. The optimiser moves a sphere a fraction of a
     # millimetre to a few millimetres a step, so most spheres' answer (clear / inside / outside but
-    # overlapping) is already decided by the bound; only the rest take the exact winding-number query
-    # and become the new anchor. The same answer as querying every sphere wherever the winding-number signed
+    # overlapping) is already decided by the bound; only the rest take the exact signed-distance query
+    # and become the new anchor. The same answer as querying every sphere wherever the signed
     # distance is 1-Lipschitz, i.e. on watertight meshes (every object asset is checked watertight).
     n, i = wp.tid()
     p = sphere_start + i
@@ -375,7 +380,7 @@ def _hand_in_object_terms(
     # Data out:
     terms: wp.array2d(dtype=float),
 ):
-    # the sign comes from the (expensive, non-differentiable) winding-number test of _sphere_inside;
+    # the sign comes from the (expensive, non-differentiable) inside test of _sphere_inside;
     # only penetrating spheres query the closest point again, differentiably and without the sign
     n, i = wp.tid()
     sign = sphere_sign[n, i]

@@ -77,7 +77,7 @@ def world_region_proximity(geoms: dict, samples: dict, world_object, bodies_per_
 @wp.kernel
 def _world_group_hand_in_object_depth(
     # Model:
-    mesh_ids: wp.array(dtype=wp.uint64),  # (objects,) each object's mesh (object frame, winding-number support)
+    mesh_ids: wp.array(dtype=wp.uint64),  # (objects,) each object's mesh (object frame)
     world_object: wp.array(dtype=wp.int32),  # (world,) the object of each world
     geom_body: wp.array(dtype=wp.int32),  # body index within a world
     geom_kind: wp.array(dtype=wp.int32),
@@ -105,7 +105,7 @@ def _world_group_hand_in_object_depth(
 def world_hand_in_object_depth(mesh_ids, world_object, geoms: dict, bodies_per_world: int, object_body: int, body_q):
     """(world,) deepest point of the hand's primitives inside each world's object (0 if none):
     over each primitive's core points (:func:`.proximity.primitive_core_point`), its radius minus the
-    winding-number signed distance of the core point to the world's object mesh (every primitive in
+    signed distance (ray-cast parity sign) of the core point to the world's object mesh (every primitive in
     one group of :func:`world_group_depth`'s kernel)."""
     dev = body_q.device
     num_worlds = world_object.shape[0]
