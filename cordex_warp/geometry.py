@@ -70,15 +70,13 @@ def surface_samples(vertices, faces, n: int, seed: int = 0, oversample: int = 8,
     return pts[keep], normals[fi[keep]], fi[keep]
 
 
-def object_mesh(asset, device=None, winding_number: bool = True) -> wp.Mesh:
-    """The ``wp.Mesh`` (BVH, object frame) of an asset's surface; with winding-number support for
-    robust inside tests unless ``winding_number`` is off."""
+def object_mesh(asset, device=None) -> wp.Mesh:
+    """The ``wp.Mesh`` (BVH, object frame) of an asset's surface (inside tests cast rays: no winding-number data)."""
     if asset.vertices is None or len(asset.vertices) == 0 or len(asset.faces) == 0:
         raise CordexError(f"object '{asset.name}'", "has no mesh")
     device = wp.get_device(device)
     return wp.Mesh(points=wp.array(np.asarray(asset.vertices, np.float32), dtype=wp.vec3, device=device),
-                   indices=wp.array(np.asarray(asset.faces, np.int32).reshape(-1), dtype=wp.int32, device=device),
-                   support_winding_number=winding_number)
+                   indices=wp.array(np.asarray(asset.faces, np.int32).reshape(-1), dtype=wp.int32, device=device))
 
 
 BOX_SLACK = 1.0e-6  # metres: the bounding boxes' margin over the float32 vertices

@@ -172,7 +172,7 @@ class Renderer:
         for a in self.assets:
             if a.vertices is None or len(a.vertices) == 0 or len(a.faces) == 0:
                 raise CordexError(f"object '{a.name}'", "empty mesh: nothing to render")
-            self.meshes.append(object_mesh(a, self.device, winding_number=False))
+            self.meshes.append(object_mesh(a, self.device))
             c = 0.5 * (a.vertices.min(0) + a.vertices.max(0))
             bounds.append([*c, float(np.linalg.norm(a.vertices - c, axis=1).max()) * 1.0001 + 1e-6])
             lab = np.zeros(len(a.faces), np.int32)
