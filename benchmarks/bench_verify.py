@@ -13,7 +13,9 @@ protocol, one grasp at a time, on MuJoCo's C backend (``use_mujoco_cpu``, its ow
 Newton's state on the same device, copied to MuJoCo every step),
 what CPU pipelines such as DexGraspBench run per worker process. Both run in this process;
 the reference is timed on --cpu-grasps grasps. Prints a table and writes JSON (--out).
-Counting the work: 700 steps x 2 substeps per grasp (sequence mode).
+Counting the work: 700 steps x 2 substeps per grasp (sequence mode), fewer with ``verify.early_exit`` (on by
+default: a grasp that fails a push is pushed no more; ``pushes a grasp`` says how many were made);
+``Msubsteps/s`` counts the substeps the grasps' worlds ran.
 """
 
 from __future__ import annotations
@@ -56,9 +58,9 @@ def bench_hand(name, args, device, tmp):
     base = {"mode": args.mode, **args.verify}
     cfg = VerifyConfig(**base)
 
-    def timed(c):
+    def timed(c, worlds=None):
         t = time.perf_counter()
-        v = Verifier(hand, hand_usd, obj_usd, asset, n, c, device)
+        v = Verifier(hand, hand_usd, obj_usd, asset, worlds or n, c, device)
         build_s = time.perf_counter() - t
         t = time.perf_counter()
         v.run(rp[:n], rq[:n], q[:n])  # warm-up: compilation, graph capture
@@ -75,13 +77,19 @@ def bench_hand(name, args, device, tmp):
     del v
     variants = []
     for extra in args.variants:  # other settings, the same grasps, one after the other
-        vv, rr, _, _, bs = timed(VerifyConfig(**{**base, **extra}))
+        extra = dict(extra)
+        worlds_v = extra.pop("worlds", None)  # not a setting: the model's worlds, each running grasps in turn
+        vv, rr, _, _, bs = timed(VerifyConfig(**{**base, **extra}), worlds_v)
         del vv
-        variants.append({"settings": extra, "batch_s": bs, "grasps_per_s": n / bs, "success": int(rr["success"].sum()),
+        variants.append({"settings": extra, "worlds": worlds_v or n, "batch_s": bs, "grasps_per_s": n / bs, "success": int(rr["success"].sum()),
                          "stable": int(rr["stable"].sum()), "overflow": int((rr["overflow"] != 0).sum()),
                          # the share of grasps with the first configuration's verdicts, and its displacements exactly
                          "same_verdict": float(np.mean((rr["stable"] == res["stable"]) & (rr["success"] == res["success"]))),
-                         "same_displacement": bool(np.array_equal(rr["displacement"], res["displacement"], equal_nan=True))})
+                         "same_displacement": bool(np.array_equal(rr["displacement"], res["displacement"], equal_nan=True)),
+                         # where both pushed (verify.early_exit pushes a grasp no more once it has failed)
+                         "same_pushed_displacement": bool(np.array_equal(*(np.where(rr["pushed"] & res["pushed"], x["displacement"], 0.0)
+                                                                           for x in (rr, res)), equal_nan=True)),
+                         "pushes_per_grasp": float(rr["pushed"].sum(1).mean())})
 
     k = min(args.cpu_grasps, n)
     # MuJoCo C steps on the host; Newton's model and state stay on the benchmark's device (a GPU
@@ -93,10 +101,11 @@ def bench_hand(name, args, device, tmp):
     for i in range(k):
         ref_stable.append(bool(ref.run(rp[n + i:n + i + 1], rq[n + i:n + i + 1], q[n + i:n + i + 1])["stable"][0]))
     cpu_s = (time.perf_counter() - t) / k
-    # steps each world runs: all six pushes in sequence mode, one push per world in parallel mode
-    steps = cfg.close_steps + (len(cfg.directions) if cfg.mode == "sequence" else 1) * cfg.push_steps
+    # steps each grasp's world runs: the pushes it was given (all six in sequence mode without verify.early_exit, one per
+    # world in parallel mode)
+    steps = cfg.close_steps + (float(res["pushed"].sum(1).mean()) if cfg.mode == "sequence" else 1) * cfg.push_steps
     return {"hand": name, "grasps": n, "worlds": worlds, "mode": str(cfg.mode), "build_s": build_s, "warmup_s": warm_s,
-            "batch_s": batch_s, "grasps_per_s": n / batch_s,
+            "batch_s": batch_s, "grasps_per_s": n / batch_s, "pushes_per_grasp": float(res["pushed"].sum(1).mean()),
             "world_substeps_per_s": worlds * steps * cfg.substeps / batch_s,
             "cpu_s_per_grasp": cpu_s, "cpu_grasps_per_s": 1.0 / cpu_s, "speedup": (n / batch_s) * cpu_s,
             "stable": int(res["stable"].sum()), "functional": int(res["functional"].sum()), "success": int(res["success"].sum()),
@@ -134,7 +143,8 @@ def main():
     ap.add_argument("--cpu-grasps", type=int, default=8, help="grasps the per-grasp CPU MuJoCo reference is timed on")
     ap.add_argument("--adapt-iterations", type=int, default=100)
     ap.add_argument("--verify", default=None, help="JSON VerifyConfig settings over the defaults, for every row")
-    ap.add_argument("--variants", default=None, help="JSON list of settings over --verify: each verifies the same grasps "
+    ap.add_argument("--variants", default=None, help="JSON list of settings over --verify (and optionally \"worlds\": a model of "
+                    "fewer worlds than grasps, each running grasps in turn): each verifies the same grasps "
                     "after the first configuration, timed the same way, with the share of verdicts it shares")
     ap.add_argument("--profile", type=int, default=0, help="kernel-time profile of this many steps after the timed batch (GPU)")
     ap.add_argument("--out", default=None)
@@ -149,7 +159,11 @@ def main():
         if not isinstance(args.verify, dict) or not isinstance(args.variants, list) or not all(isinstance(x, dict) for x in args.variants):
             raise ValueError("--verify takes a JSON object, --variants a JSON list of objects")
         for extra in [{}, *args.variants]:
-            from_dict(VerifyConfig, {"mode": args.mode, **args.verify, **extra}, "--verify / --variants")
+            worlds = extra.get("worlds", 1)
+            if not isinstance(worlds, int) or isinstance(worlds, bool) or not 1 <= worlds <= args.grasps:
+                raise ValueError(f"--variants: worlds must be a whole number from 1 to --grasps ({args.grasps}), not {worlds!r}")
+            from_dict(VerifyConfig, {"mode": args.mode, **args.verify, **{k: v for k, v in extra.items() if k != "worlds"}},
+                      "--verify / --variants")
     except (ValueError, TypeError, CordexError) as e:
         ap.error(str(e).splitlines()[0])
 
@@ -176,9 +190,10 @@ def main():
         if r["overflow"]:
             print(f"{r['hand']}: {r['overflow']} grasps overflowed a capacity (counted as failures)")
         for x in r["variants"]:
-            print(f"{r['hand']:8s} {json.dumps(x['settings'])}: {x['batch_s']:.2f} s, {x['grasps_per_s']:.1f} grasps/s "
-                  f"({x['grasps_per_s'] / r['grasps_per_s']:.3f}x), stable {x['stable']}, success {x['success']}, "
-                  f"overflow {x['overflow']}, same verdicts {x['same_verdict']:.4f}, same displacements {x['same_displacement']}")
+            print(f"{r['hand']:8s} {json.dumps(x['settings'])}, {x['worlds']} worlds: {x['batch_s']:.2f} s, {x['grasps_per_s']:.1f} "
+                  f"grasps/s ({x['grasps_per_s'] / r['grasps_per_s']:.3f}x), stable {x['stable']}, success {x['success']}, "
+                  f"overflow {x['overflow']}, same verdicts {x['same_verdict']:.4f}, same displacements {x['same_displacement']} "
+                  f"(where both pushed {x['same_pushed_displacement']}), {x['pushes_per_grasp']:.2f} pushes a grasp")
         if r["profile"]:
             p = r["profile"]
             print(f"{r['hand']} profile ({p['steps']} steps, no graph): {p['kernels_ms_per_step']:.3f} ms of kernels, "

@@ -117,22 +117,26 @@ def _confusion(batched: np.ndarray, reference: np.ndarray) -> dict:
             "reference_only": int(np.sum(~b & r)), "neither": int(np.sum(~b & ~r))}
 
 
-def _moved(disp, rot, cfg, bound) -> dict:
-    """What a simulator's displacements (m) and rotations (deg) per direction say under the protocol."""
+def _moved(disp, rot, cfg, bound, pushed=None) -> dict:
+    """What a simulator's displacements (m) and rotations (deg) per direction say under the protocol, over the
+    directions it pushed (``pushed``, default all: verify.early_exit pushes no more after a failed one)."""
     disp, rot = np.asarray(disp, np.float64), np.asarray(rot, np.float64)
-    return {"diverged": ~np.isfinite(disp), "ejected": ~(disp <= bound), "slid": ~(disp < cfg.max_displacement),
-            "turned": np.zeros(len(disp), bool) if cfg.max_rotation_deg is None else ~(rot < cfg.max_rotation_deg)}
+    on = np.ones(disp.shape, bool) if pushed is None else np.asarray(pushed, bool)
+    return {"diverged": ~np.isfinite(disp) & on, "ejected": ~(disp <= bound) & on, "slid": ~(disp < cfg.max_displacement) & on,
+            "turned": np.zeros(len(disp), bool) if cfg.max_rotation_deg is None else ~(rot < cfg.max_rotation_deg) & on}
 
 
 def _reason(b: dict, r: dict, cfg, bound) -> str:
     """A short reason for a disagreement on ``stable`` between the batched results ``b`` and MuJoCo C ``r``
-    (each: stable, displacement m and rotation deg per direction; ``b`` may name its failure)."""
+    (each: stable, displacement m and rotation deg per direction, optionally the directions pushed; ``b`` may
+    name its failure)."""
     from .verify import OVERFLOW_PREFIX
 
     if str(b.get("failure", "")).startswith(OVERFLOW_PREFIX):
         return f"the batched simulation overflowed a buffer ({b['failure']}): judged unstable whatever it moved"
     dirs = list(cfg.directions)
-    mb, mr = _moved(b["displacement"], b["rotation"], cfg, bound), _moved(r["displacement"], r["rotation"], cfg, bound)
+    mb = _moved(b["displacement"], b["rotation"], cfg, bound, b.get("pushed"))
+    mr = _moved(r["displacement"], r["rotation"], cfg, bound, r.get("pushed"))
     b_says = not (mb["slid"].any() or mb["turned"].any())
     if bool(b["stable"]) != b_says:
         return f"the results' stable flag ({bool(b['stable'])}) does not match their own displacements (edited or other results?)"
@@ -184,7 +188,7 @@ def simulate_reference(hand, hand_usd: str, objects, grasp_object, root_pos, roo
     grasp_object = np.asarray(grasp_object, np.int64).reshape(-1)
     n, D = len(grasp_object), len(protocol.directions)
     out = {"displacement": np.zeros((n, D)), "rotation": np.zeros((n, D)), "stable": np.zeros(n, bool), "ejected": np.zeros(n, bool),
-           "runs_per_grasp": len(cfgs)}
+           "pushed": np.ones((n, D), bool), "runs_per_grasp": len(cfgs)}
     for o in dict.fromkeys(grasp_object.tolist()):  # one model per object (per direction in parallel mode)
         p, asset = objects[o]
         if asset.mass <= 0:
@@ -196,6 +200,7 @@ def simulate_reference(hand, hand_usd: str, objects, grasp_object, root_pos, roo
             runs = [m.run(root_pos[j:j + 1], root_quat[j:j + 1], q[j:j + 1]) for m in built]
             out["displacement"][j] = np.concatenate([x["displacement"][0] for x in runs])
             out["rotation"][j] = np.concatenate([x["rotation"][0] for x in runs])
+            out["pushed"][j] = np.concatenate([x["pushed"][0] for x in runs])
             out["stable"][j] = all(bool(x["stable"][0]) for x in runs)
             out["ejected"][j] = any(bool(x["ejected"][0]) for x in runs)
             if log is not None:
@@ -270,6 +275,7 @@ def crosscheck(results_path: str, grasps_path: str | None = None, *, sample: int
         sim = simulate_reference(h, hand_usd, obj_files, [used.index(o) for o in oi.tolist()], a["root_pos"][idx],
                                  a["root_quat"][idx], a["q"][idx], protocol, ref_sub, device, say)
     r_disp, r_rot, r_stable, r_ejected = sim["displacement"], sim["rotation"], sim["stable"], sim["ejected"]
+    r_pushed = sim.get("pushed", np.ones(np.shape(r_disp), bool))
     seconds = time.perf_counter() - t0
 
     b_stable = arr["stable"][rows].astype(bool)
@@ -292,8 +298,9 @@ def crosscheck(results_path: str, grasps_path: str | None = None, *, sample: int
         if b_stable[j] != r_stable[j] or b_success[j] != r_success[j]:
             if b_stable[j] != r_stable[j]:
                 why = _reason({"stable": b_stable[j], "displacement": arr["displacement"][r], "rotation": arr["rotation"][r],
-                               "failure": row["batched_failure"]},
-                              {"stable": r_stable[j], "displacement": r_disp[j], "rotation": r_rot[j]}, protocol, bound)
+                               "failure": row["batched_failure"], "pushed": arr["pushed"][r]},
+                              {"stable": r_stable[j], "displacement": r_disp[j], "rotation": r_rot[j], "pushed": r_pushed[j]},
+                              protocol, bound)
             else:
                 why = (f"stable in both; the results' success ({bool(b_success[j])}) does not follow from their own "
                        f"checks (failure: '{row['batched_failure']}')")

@@ -152,6 +152,8 @@ def _load(grasps_paths: list, results_paths: list) -> list:
             ok, stable = np.asarray(a["success"], bool), np.asarray(a["stable"], bool)
             verdict[gi] = np.where(ok, "success", np.where(stable, "stable", "unstable"))
             disp = np.asarray(a["displacement"], np.float64).reshape(len(gi), -1)
+            pushed = np.asarray(a["pushed"], bool).reshape(disp.shape)  # verify.early_exit: the others were not pushed
+            disp = np.where(pushed, disp, 0.0)
             worst[gi] = np.where(np.isfinite(disp).all(1), np.nan_to_num(disp, nan=np.inf).max(1, initial=0.0), np.inf)
             for j, r in zip(gi, np.asarray(a["failure"]).astype(str)):
                 if verdict[j] == "stable":  # why a stable grasp failed: not functional, avoid contact, penetration

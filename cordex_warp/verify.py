@@ -61,7 +61,12 @@ Version 1 files have no ``ejected``: it is derived on loading from their ``displ
 recorded protocol (their ``failure`` stays as written, without "ejected"). Version 3 adds
 ``second_opinion`` (N,) int8: -1 not asked (off, or the batch rejected the grasp), 0 rejected by MuJoCo C
 (``failure`` "second_opinion:unstable:..." or "second_opinion:ejected:..."), 1 accepted by both; older files
-read as -1.
+read as -1. Version 4 adds ``pushed`` (N, 6) bool, the directions pushed: with ``early_exit`` (on by default) a
+grasp that moved (or, if judged, turned) too far in a push is pushed no more, since it can no longer be stable
+or succeed; its later directions hold NaN displacement and rotation, its failure names the direction it failed
+in, and ``ejected`` and ``avoid_contact`` see only the pushes made. Older files read as every direction pushed.
+In sequence mode a batch's worlds are slots: a model of fewer worlds than grasps runs them in turn, a world
+taking its object's next grasp as the last leaves it (:meth:`MixedVerifier.run`).
 :meth:`MixedVerifier.run` also returns, not saved: ``start_opening`` (N, dof), the fraction each joint
 started opened; ``grasp_finger_distance`` (N, F) m, each finger to the functional region at the grasp
 as given, before any step, and ``functional_at_grasp`` (N,) bool, the functional check there (beside
@@ -93,11 +98,12 @@ from .npz_io import atomic_savez, load_npz_with_meta
 
 # 2: per-grasp ``ejected`` (version 1 files get it derived from their displacements on loading)
 # 3: per-grasp ``second_opinion`` (older files: -1, none asked)
-FORMAT, VERSION = "cordex-verify", 3
+# 4: per-grasp and direction ``pushed`` (verify.early_exit; older files: every direction pushed)
+FORMAT, VERSION = "cordex-verify", 4
 DIRECTIONS = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
 SET_FUNCTIONAL, SET_AVOID, SET_SURFACE = 0, 1, 2
 RESULT_ARRAYS = ("grasp_index", "success", "stable", "functional", "avoid_contact", "displacement", "rotation",
-                 "penetration", "finger_distance", "avoid_distance", "failure", "ejected", "second_opinion")
+                 "penetration", "finger_distance", "avoid_distance", "failure", "ejected", "second_opinion", "pushed")
 # what a grasp's second opinion (verify.second_opinion) said: not asked (the batch rejected it, or it was off),
 # rejected (not held in MuJoCo C), accepted
 OPINION_NONE, OPINION_REJECTED, OPINION_ACCEPTED = -1, 0, 1
@@ -184,6 +190,12 @@ class VerifyConfig:
     max_displacement: float = setting(0.02, min=0, min_exclusive=True, help="stability threshold, m")
     max_rotation_deg: float | None = setting(None, min=0, option="--max-rotation",
                                              help="optional rotation threshold, degrees (none: reported, not judged)")
+    # A grasp that has failed a push can no longer be stable or succeed: simulating its other pushes only costs
+    # (benchmarks/NOTES_verify.md, "Early exit")
+    early_exit: bool = setting(True, cli=False, help="sequence mode: a grasp whose object moved (or, if judged, turned) too far "
+                               "in a push is not pushed again: its object is taken out of the hand's reach and its later "
+                               "directions are not measured (displacement and rotation NaN, pushed false); verdicts as "
+                               "without, but ejected and avoid_contact see only the pushes made")
     # A hand that starts deeper than 3 mm (about 40 % of the thinnest fingertip's radius) passes through
     # the object rather than touching it: such starts trap the object in the simulation (opened hands
     # then "hold" it; benchmarks/NOTES_verify.md)
@@ -223,6 +235,9 @@ class VerifyConfig:
     region_samples: int = setting(1024, min=1, cli=False, help="surface samples per region for the proximity checks")
     seed: int = setting(0, min=0, help="random seed of the region samples")
     batch: int | None = setting(None, min=1, help="grasps per batch, spanning objects (none: 4096 on a GPU, 128 on the CPU)")
+    worlds: int | None = setting(None, min=1, help="sequence mode: worlds of a batch's model (none: one per grasp); fewer run "
+                                 "the batch's grasps in turn, a world taking its object's next grasp as the last leaves it "
+                                 "(at least one world per object)")
     second_opinion: bool = setting(False, cli=False, help="re-simulate every grasp the batch accepts in MuJoCo C (its own "
                                    "contacts, one grasp at a time): a grasp succeeds only if both simulators hold it")
     second_opinion_substeps: int = setting(8, min=1, cli=False, help="MuJoCo C substeps per step of the second opinion "
@@ -326,10 +341,11 @@ def ejection_bound(cfg) -> np.ndarray:
     return np.maximum(EJECTION_SAFETY * push_reach(cfg), _protocol(cfg)["max_displacement"])
 
 
-def ejections(displacement, cfg) -> np.ndarray:
-    """(N, D) bool: the directions in which an object ended farther than :func:`ejection_bound`
-    (or at a non-finite displacement: the simulation diverged). A grasp is ejected if any is true."""
-    return ~(np.asarray(displacement, np.float64) <= ejection_bound(cfg))
+def ejections(displacement, cfg, pushed=None) -> np.ndarray:
+    """(N, D) bool: the directions pushed (``pushed`` (N, D), default all) in which an object ended farther than
+    :func:`ejection_bound` (or at a non-finite displacement: the simulation diverged). A grasp is ejected if any is true."""
+    out = ~(np.asarray(displacement, np.float64) <= ejection_bound(cfg))
+    return out if pushed is None else out & np.asarray(pushed, bool)
 
 
 def describe_ejections(count: int, bound) -> str:
@@ -351,6 +367,8 @@ class _Tables:
     joint_coord: np.ndarray  # (J,) coordinate index within a world of each hand joint
     object_body: int
     object_coord: int  # first coordinate of the object's free joint
+    object_dof: int  # first velocity coordinate of the object's free joint
+    dofs_per_world: int
     template_q: np.ndarray  # (coords_per_world,)
 
 
@@ -472,8 +490,9 @@ class MixedVerifier:
             templates[o], tables[o] = self._template(newton, hb, o)
         first = tables[self.world_object[0]]
         for o, t in tables.items():
-            if (t.bodies_per_world, t.coords_per_world, t.object_body, t.object_coord) != \
-                    (first.bodies_per_world, first.coords_per_world, first.object_body, first.object_coord) \
+            if (t.bodies_per_world, t.coords_per_world, t.object_body, t.object_coord, t.object_dof, t.dofs_per_world) != \
+                    (first.bodies_per_world, first.coords_per_world, first.object_body, first.object_coord, first.object_dof,
+                     first.dofs_per_world) \
                     or not np.array_equal(t.link_body, first.link_body) or not np.array_equal(t.joint_coord, first.joint_coord):
                 raise CordexError(self.objects[o][0], "this object's model is laid out unlike the others' (expected one free rigid body)")
         self.tables = first
@@ -585,6 +604,7 @@ class MixedVerifier:
             raise CordexError("hand USD", f"has no joint {e} of hand '{h.name}'") from None
         return _Tables(bodies_per_world=tb.body_count, coords_per_world=len(tb.joint_q), link_body=link_body,
                        joint_coord=joint_coord, object_body=nh_bodies, object_coord=int(tb.joint_q_start[nh_joints]),
+                       object_dof=int(tb.joint_qd_start[nh_joints]), dofs_per_world=len(tb.joint_qd),
                        template_q=np.array(tb.joint_q, np.float64))
 
     def _geom_tables(self) -> dict:
@@ -730,136 +750,258 @@ class MixedVerifier:
         bq = state.body_q.numpy().reshape(self.worlds, self.tables.bodies_per_world, 7)
         return bq[:, self.tables.object_body].astype(np.float64)
 
-    def run(self, root_pos, root_quat, q, record: list[int] | None = None) -> dict:
-        """Verify up to ``num_grasps`` grasps (object-frame root poses, wxyz; actuated joint angles),
-        grasp ``i`` on object ``grasp_object[i]``.
+    def run(self, root_pos, root_quat, q, record: list[int] | None = None, grasp_object=None) -> dict:
+        """Verify grasps (object-frame root poses, wxyz; actuated joint angles), grasp ``i`` on object
+        ``grasp_object[i]`` (default: the worlds' own objects, ``self.grasp_object[:N]``, a world each; with more
+        grasps than worlds, the model's one object).
+
+        Sequence mode: the worlds are slots, each running grasps of its object one after another, so a batch
+        may hold more grasps than worlds. A grasp leaves its world when its last push is done or, with
+        ``early_exit``, when it fails one; the next grasp of that object takes the world at once where
+        ``close_steps`` equals ``push_steps`` (every world then runs blocks of that many steps, each at its
+        own phase), else once every world is free. A world's grasp sees only its own world: its results do
+        not depend on the batch it ran in. Parallel mode: at most ``num_grasps`` grasps, one world per grasp
+        and direction.
 
         Returns per-grasp arrays (see the module docstring) and, for grasps listed in ``record``
         (indices into this batch), their recordings under ``"recordings"``.
         """
-        import newton
-
-        from .transforms import quat_conj, quat_mul, quat_rotate, xyzw_to_wxyz
+        from .transforms import quat_conj, quat_rotate
 
         cfg, h, t = self.cfg, self.hand, self.tables
         n = len(q)
-        if not 1 <= n <= self.num_grasps:
-            raise CordexError("verify", f"batch of {n} grasps for a model of {self.num_grasps}")
-        pad = self.num_grasps - n
-        # padding worlds: the last grasp's hand, PAD_DISTANCE from its object
-        far = np.asarray(root_pos[-1:], np.float64) + np.array([[0.0, 0.0, PAD_DISTANCE]])
-        rp = np.concatenate([root_pos, np.repeat(far, pad, 0)])
-        rq = np.concatenate([root_quat, np.repeat(root_quat[-1:], pad, 0)])
-        qa = h.check_q(np.concatenate([q, np.repeat(q[-1:], pad, 0)]))
-        rq = rq / np.linalg.norm(rq, axis=1, keepdims=True)
-        rep = self.rep
-        rp, rq, qa = (np.repeat(a, rep, 0) for a in (rp, rq, qa))
-        W = self.worlds
-        # where each joint opens to at the start and closes towards (verify.closing)
-        q_open, close_step = closing_ends(h, cfg, rp, rq, qa, self.world_com)
-        q_grasp = h.full_q(qa)
-        m, s0 = self.model, self.states[0]
-        opening = self._start_opening(rp, rq, qa, q_open)  # (W, dof) per joint: how far it opens
-        q_start = h.full_q(np.clip(qa + opening * (q_open - qa), h.lower, h.upper))
-        q_target = h.full_q(np.clip(qa + cfg.squeeze_fraction * close_step, h.lower, h.upper))
-
-        # initial penetration at the grasp as given
-        Qg = self._world_q(rp, rq, q_grasp)
-        self.scratch.joint_q.assign(Qg.reshape(-1).astype(np.float32))
-        newton.eval_fk(m, self.scratch.joint_q, self.scratch.joint_qd, self.scratch)
-        # both ways; the hand-in-object depth is >= 0
-        prox0 = self._proximity(self.scratch)
-        pen = np.maximum(-prox0[:, SET_SURFACE, -1], self._hand_in_object(self.scratch))
-        grasp_finger_d = prox0[:, SET_FUNCTIONAL, :-1].astype(np.float64)  # before any step: where the grasp put the fingers
-
-        # reset: opened hand, object at rest, drive targets, solver warm start
-        Q0 = self._world_q(rp, rq, q_start)
-        for st in self.states:
-            st.joint_q.assign(Q0.reshape(-1).astype(np.float32))
-            st.joint_qd.zero_()
-            newton.eval_fk(m, st.joint_q, st.joint_qd, st)
-        T = self._template_q.copy()
-        T[:, t.joint_coord] = q_target
-        self.control.joint_target_q.assign(T.reshape(-1).astype(np.float32))
-        warm = getattr(getattr(self.solver, "mjw_data", None), "qacc_warmstart", None)
-        if warm is not None:
-            warm.zero_()
-        self.force.zero_()
-        self._overflow.zero_()
-
-        rec_worlds = sorted({int(i) * rep for i in (record or [])})
-        frames = {w: [] for w in rec_worlds}
+        if grasp_object is not None:
+            go = np.asarray(grasp_object, np.int64).reshape(-1)
+        elif n <= self.num_grasps or len(self.objects) == 1:
+            go = self.grasp_object[:n] if n <= self.num_grasps else np.zeros(n, np.int64)
+        else:
+            raise CordexError("verify", f"{n} grasps for {self.num_grasps} worlds of {len(self.objects)} objects: name each "
+                                        "grasp's object (grasp_object)")
+        if n < 1 or len(go) != n or len(root_pos) != n or len(root_quat) != n:
+            raise CordexError("verify", f"a batch needs one object, root pose and joint vector per grasp (got {len(go)}, "
+                                        f"{len(root_pos)}, {len(root_quat)} for {n} grasps)")
+        parallel = cfg.mode == "parallel"
+        if parallel and (n > self.num_grasps or not np.array_equal(go, self.grasp_object[:n])):
+            raise CordexError("verify", f"parallel mode verifies up to {self.num_grasps} grasps on the worlds' own objects")
+        missing = set(go.tolist()) - set(self.world_object.tolist())
+        if missing:
+            raise CordexError("verify", f"no world of this model holds object {sorted(missing)[0]}")
+        W, D, rep = self.worlds, self.num_dirs, self.rep
+        root_pos = np.asarray(root_pos, np.float64)
+        root_quat = np.asarray(root_quat, np.float64)
+        root_quat = root_quat / np.linalg.norm(root_quat, axis=1, keepdims=True)
+        qa_all = h.check_q(np.asarray(q, np.float64))
+        F = len(h.fingers)
+        # per grasp: what the simulation measured
+        g = {"disp": np.full((n, D), np.nan), "rot": np.full((n, D), np.nan), "pushed": np.zeros((n, D), bool),
+             "pen": np.zeros(n), "grasp_finger_d": np.full((n, F), np.nan), "finger_d": np.full((n, F), np.nan),
+             "avoid_d": np.full(n, np.inf), "closing_disp": np.zeros(n), "opening": np.zeros((n, h.dof)),
+             "overflow": np.zeros(n, np.int32)}
+        # per world: its grasp (-1: none), phase (0 closing, k > 0 pushing direction k - 1), the grasp's root pose
+        # and joints (a world without a grasp holds the last grasp's hand PAD_DISTANCE from its object)
+        slot, phase = np.full(W, -1), np.zeros(W, np.int64)
+        self._w = {"rp": np.repeat(root_pos[-1:] + np.array([[0.0, 0.0, PAD_DISTANCE]]), W, 0),
+                   "rq": np.repeat(root_quat[-1:], W, 0), "qa": np.repeat(qa_all[-1:], W, 0),
+                   "start": np.zeros((W, 7)), "closed": np.zeros((W, 7))}
+        queue = {o: list(np.nonzero(go == o)[0][::-1]) for o in dict.fromkeys(go.tolist())}  # popped from the end
+        rec = {int(i) for i in (record or [])}
+        frames = {i: [] for i in rec}
+        hook_worlds = {}  # world -> recorded grasp it holds
 
         def on_step(_i=None):
-            bq = s0.body_q.numpy().reshape(W, t.bodies_per_world, 7)
-            for w in rec_worlds:
-                frames[w].append(bq[w].copy())
+            if hook_worlds:
+                bq = self.states[0].body_q.numpy().reshape(W, t.bodies_per_world, 7)
+                for w, i in hook_worlds.items():
+                    frames[i].append(bq[w].copy())
 
-        hook = on_step if rec_worlds else None
-        if hook:
-            on_step()
-        start = self._object_pose(s0)
-        self._steps(cfg.close_steps, hook)
-        closed = self._object_pose(s0)
-        closing_disp = np.linalg.norm(closed[:, :3] - start[:, :3], axis=1)
-        prox = self._proximity(s0)
-        finger_d = prox[:, SET_FUNCTIONAL, :-1].astype(np.float64)
-        avoid_d = prox[:, SET_AVOID, -1].astype(np.float64)
-        disp = np.zeros((W, self.num_dirs))
-        rot = np.zeros((W, self.num_dirs))
-        R0 = quat_conj(xyzw_to_wxyz(closed[:, 3:7]))  # inverse of the closed orientation
-        inv_rq = quat_conj(rq)
+        hook = on_step if rec else None
         force_dirs = np.array([DIRECTIONS[d] for d in cfg.directions], np.float64)
-        # object axes at the start are the grasp frame's: world force = R(inv(root_quat)) @ e, force_scale x the world's object mass
+        # world force = R(inv(root_quat)) @ e (the object's axes at the start are the grasp frame's), force_scale x the mass
         magnitude = (cfg.force_scale * self.world_mass)[:, None]
-        phases = [None] if cfg.mode == "parallel" else range(self.num_dirs)
-        for k in phases:
-            if k is None:
-                e = force_dirs[np.arange(W) % self.num_dirs]
-            else:
-                e = np.repeat(force_dirs[k:k + 1], W, 0)
-            self.force.assign((quat_rotate(inv_rq, e) * magnitude).astype(np.float32))
-            self._steps(cfg.push_steps, hook)
-            pose = self._object_pose(s0)
-            dpos = np.linalg.norm(pose[:, :3] - closed[:, :3], axis=1)
-            dq = quat_mul(xyzw_to_wxyz(pose[:, 3:7]), R0)
-            ang = np.degrees(2 * np.arccos(np.clip(np.abs(dq[:, 0]), 0.0, 1.0)))
-            col = np.arange(W) % self.num_dirs if k is None else np.full(W, k)  # each world's direction
-            disp[np.arange(W), col], rot[np.arange(W), col] = dpos, ang
-            avoid_d = np.minimum(avoid_d, self._proximity(s0)[:, SET_AVOID, -1])
+        early = cfg.early_exit and not parallel
+        refill = not parallel and cfg.close_steps == cfg.push_steps
+        self._overflow.zero_()
+        first, released = True, np.zeros(W, bool)
+        while True:
+            # worlds without a grasp take the next of their object's (all at once, or as they come free)
+            free = slot < 0
+            take_w, take_g = [], []
+            if free.all() or (refill and free.any()):
+                for w in np.nonzero(free)[0].tolist():
+                    if parallel:
+                        if first and w // rep < n:
+                            take_w.append(w), take_g.append(w // rep)
+                        continue
+                    qo = queue.get(int(self.world_object[w]))
+                    if qo:
+                        take_w.append(w), take_g.append(int(qo.pop()))
+            taken = np.zeros(W, bool)
+            taken[take_w] = True
+            if (released & ~taken).any():  # nothing left for them: out of reach until the batch ends
+                self._park(released & ~taken)
+            released[:] = False
+            if take_w or first:
+                self._assign(np.array(take_w, np.int64), np.array(take_g, np.int64), root_pos, root_quat, qa_all, g, first)
+                slot[take_w], phase[take_w] = take_g, 0
+                first = False
+                if rec:
+                    bq = self.states[0].body_q.numpy().reshape(W, t.bodies_per_world, 7)
+                    for w, i in zip(take_w, take_g):
+                        if i in rec and w % rep == 0:
+                            hook_worlds[w] = i
+                            frames[i].append(bq[w].copy())
+            active = slot >= 0
+            if not active.any():
+                break
+            # one block: the closing worlds close, the others push along their direction
+            k_dir = np.arange(W) % D if parallel else np.clip(phase - 1, 0, D - 1)
+            pushing = active & (phase > 0)
+            e = np.where(pushing[:, None], force_dirs[k_dir], 0.0)
+            self.force.assign((quat_rotate(quat_conj(self._w["rq"]), e) * magnitude).astype(np.float32))
+            self._steps(cfg.push_steps if pushing.any() else cfg.close_steps, hook)
+            done = self._harvest(slot, phase, pushing, active & ~pushing, k_dir, g, early)
+            if done.any():
+                bits = self._overflow.numpy()
+                np.bitwise_or.at(g["overflow"], slot[done], bits[done])
+                bits[done] = 0
+                self._overflow.assign(bits)
+                hook_worlds = {w: i for w, i in hook_worlds.items() if not done[w]}
+                slot[done] = -1
+                released = done & (not parallel)
         self.force.zero_()
-
-        if cfg.mode == "parallel":  # gather the directions of each grasp; checks from its first world
-            idx = np.arange(self.num_grasps) * rep
-            disp = np.stack([disp[idx + c, c] for c in range(self.num_dirs)], 1)
-            rot = np.stack([rot[idx + c, c] for c in range(self.num_dirs)], 1)
-            avoid_d = avoid_d.reshape(self.num_grasps, rep).min(1)
-            finger_d, pen, opening = finger_d[idx], pen[idx], opening[idx]
-            grasp_finger_d, closing_disp = grasp_finger_d[idx], closing_disp[idx]
-        out = self._judge(self.grasp_object[:n], disp[:n], rot[:n], pen[:n], finger_d[:n], avoid_d[:n])
-        out.update(self._overflowed(out))
+        out = self._judge(go, g["disp"], g["rot"], g["pen"], g["finger_d"], g["avoid_d"], g["pushed"])
+        out.update(self._overflowed(out, g["overflow"]))
         if cfg.second_opinion and cfg.backend != Backend.MUJOCO_CPU:
-            out.update(self._second_opinion(out, root_pos[:n], root_quat[:n], q[:n]))
+            out.update(self._second_opinion(out, go, root_pos, root_quat, qa_all))
         # not saved in results files: where a grasp was lost (benchmarks/eval_grasps.py reports them)
-        out["start_opening"] = opening[:n]  # (n, dof): the fraction each joint started opened
+        out["start_opening"] = g["opening"]  # (n, dof): the fraction each joint started opened
+
         # (n, F) m and (n,): the functional check at the grasp as given, each object's grasps by its own region
         def at_grasp(o, sel):
             d, _, fn = region_check(cfg, h.fingers, self.objects[o][1].designated_fingers, self.object_has_set[o][SET_FUNCTIONAL],
-                                    grasp_finger_d[sel])
+                                    g["grasp_finger_d"][sel])
             return {"grasp_finger_distance": d, "functional_at_grasp": fn}
-        out.update(self._by_object(self.grasp_object[:n], at_grasp))
-        out["closing_displacement"] = closing_disp[:n]  # (n,) m: how far the object moved while the hand closed
-        if rec_worlds:
-            out["recordings"] = {w // rep: self._recording(np.array(frames[w]), rp[w], rq[w]) for w in rec_worlds}
+        out.update(self._by_object(go, at_grasp))
+        out["closing_displacement"] = g["closing_disp"]  # (n,) m: how far the object moved while the hand closed
+        if rec:
+            out["recordings"] = {i: self._recording(np.array(frames[i]), root_pos[i], root_quat[i]) for i in sorted(rec) if frames[i]}
         return out
 
-    def _overflowed(self, out) -> dict:
+    def _assign(self, worlds, grasps, root_pos, root_quat, qa_all, g, first: bool):
+        """Start grasps ``grasps`` in ``worlds`` (each (k,)): the hand opened (``open_fraction``) at the grasp's root
+        pose, the object at rest, the drive targets past the grasp, the solver's warm start cleared; and each
+        grasp's initial penetration and fingers' distances to the functional region at the grasp as given. The
+        other worlds are left bit for bit (``first``: every world is set, those without a grasp to their
+        padding)."""
+        import newton
+
+        cfg, h, t, W, m = self.cfg, self.hand, self.tables, self.worlds, self.model
+        w = self._w
+        w["rp"][worlds], w["rq"][worlds], w["qa"][worlds] = root_pos[grasps], root_quat[grasps], qa_all[grasps]
+        rp, rq, qa = w["rp"], w["rq"], w["qa"]
+        q_open, close_step = closing_ends(h, cfg, rp, rq, qa, self.world_com)
+        opening = self._start_opening(rp, rq, qa, q_open)  # (W, dof) per joint: how far it opens
+        q_start = h.full_q(np.clip(qa + opening * (q_open - qa), h.lower, h.upper))
+        q_target = h.full_q(np.clip(qa + cfg.squeeze_fraction * close_step, h.lower, h.upper))
+        # initial penetration at the grasp as given, both ways (the hand-in-object depth is >= 0)
+        sc = self.scratch
+        sc.joint_q.assign(self._world_q(rp, rq, h.full_q(qa)).reshape(-1).astype(np.float32))
+        newton.eval_fk(m, sc.joint_q, sc.joint_qd, sc)
+        prox0 = self._proximity(sc)
+        pen = np.maximum(-prox0[:, SET_SURFACE, -1], self._hand_in_object(sc))
+        lead = worlds % self.rep == 0  # parallel: a grasp's checks from its first world
+        wl, gl = worlds[lead], grasps[lead]
+        g["pen"][gl] = pen[wl]
+        g["grasp_finger_d"][gl] = prox0[wl, SET_FUNCTIONAL, :-1]  # before any step: where the grasp put the fingers
+        g["opening"][gl] = opening[wl]
+        # the opened start: joint coordinates and, by forward kinematics, the bodies
+        sc.joint_q.assign(self._world_q(rp, rq, q_start).reshape(-1).astype(np.float32))
+        sc.joint_qd.zero_()
+        newton.eval_fk(m, sc.joint_q, sc.joint_qd, sc)
+        T = self._template_q.copy()
+        T[:, t.joint_coord] = q_target
+        T = T.astype(np.float32)
+        warm = getattr(getattr(self.solver, "mjw_data", None), "qacc_warmstart", None)
+        if first:
+            for st in self.states:
+                st.joint_q.assign(sc.joint_q)
+                st.joint_qd.zero_()
+                st.body_q.assign(sc.body_q)
+                st.body_qd.zero_()
+            self.control.joint_target_q.assign(T.reshape(-1))
+            if warm is not None:
+                warm.zero_()
+        elif len(worlds):
+            s0 = self.states[0]
+            for arr, src in ((s0.joint_q, sc.joint_q), (s0.body_q, sc.body_q), (s0.joint_qd, None), (s0.body_qd, None),
+                             (self.control.joint_target_q, T), (warm, None)):
+                if arr is None:
+                    continue
+                host = arr.numpy()
+                rows = host.reshape(W, -1)  # a view: the worlds' rows
+                rows[worlds] = 0.0 if src is None else (src if isinstance(src, np.ndarray) else src.numpy()).reshape(W, -1)[worlds]
+                arr.assign(host)
+        w["start"][worlds] = self._object_pose(self.states[0])[worlds]
+
+    def _harvest(self, slot, phase, pushing, closing, k_dir, g, early: bool) -> np.ndarray:
+        """After a block: the closing worlds' grasps closed (their object's pose, the fingers' distances to the
+        functional region, the avoidance distance), the pushing worlds' grasps measured (displacement and
+        rotation from the closed pose); returns (W,) the worlds whose grasp is done (every push made, or with
+        ``early`` one failed). Moves the worlds' phases on."""
+        from .transforms import quat_conj, quat_mul, xyzw_to_wxyz
+
+        cfg, W, D, w = self.cfg, self.worlds, self.num_dirs, self._w
+        pose, prox = self._object_pose(self.states[0]), self._proximity(self.states[0])
+        done = np.zeros(W, bool)
+        if closing.any():
+            i = slot[closing]
+            w["closed"][closing] = pose[closing]
+            c1 = closing & (np.arange(W) % self.rep == 0)  # parallel: a grasp's closing checks from its first world
+            i1 = slot[c1]
+            g["closing_disp"][i1] = np.linalg.norm(pose[c1, :3] - w["start"][c1, :3], axis=1)
+            g["finger_d"][i1] = prox[c1, SET_FUNCTIONAL, :-1]
+            np.minimum.at(g["avoid_d"], i, prox[closing, SET_AVOID, -1])
+            phase[closing] = 1
+        if pushing.any():
+            i, k = slot[pushing], k_dir[pushing]
+            dpos = np.linalg.norm(pose[pushing, :3] - w["closed"][pushing, :3], axis=1)
+            dq = quat_mul(xyzw_to_wxyz(pose[pushing, 3:7]), quat_conj(xyzw_to_wxyz(w["closed"][pushing, 3:7])))
+            ang = np.degrees(2 * np.arccos(np.clip(np.abs(dq[:, 0]), 0.0, 1.0)))
+            g["disp"][i, k], g["rot"][i, k], g["pushed"][i, k] = dpos, ang, True
+            np.minimum.at(g["avoid_d"], i, prox[pushing, SET_AVOID, -1])
+            last = np.ones(len(i), bool) if self.rep > 1 else (k == D - 1)
+            if early:
+                last |= _bad_directions(cfg, dpos[:, None], ang[:, None])[0][:, 0]
+            done[np.nonzero(pushing)[0][last]] = True
+            phase[pushing] += 1
+        return done
+
+    def _park(self, worlds: np.ndarray):
+        """Take the objects of ``worlds`` (W,) bool out of their hands' reach, at rest (verify.early_exit): each
+        is moved ``PAD_DISTANCE`` up, where no contact is found, and is pushed no more (the caller zeroes its
+        force); the other worlds' state is left bit for bit."""
+        t, W, s0 = self.tables, self.worlds, self.states[0]
+        q = s0.joint_q.numpy().reshape(W, t.coords_per_world)
+        qd = s0.joint_qd.numpy().reshape(W, t.dofs_per_world)
+        bq = s0.body_q.numpy().reshape(W, t.bodies_per_world, 7)
+        bqd = s0.body_qd.numpy().reshape(W, t.bodies_per_world, 6)
+        oc, od, ob = t.object_coord, t.object_dof, t.object_body
+        q[worlds, oc + 2] += PAD_DISTANCE  # the free joint and its body move alike
+        bq[worlds, ob, 2] += PAD_DISTANCE
+        qd[worlds, od:od + 6] = 0.0
+        bqd[worlds, ob] = 0.0
+        s0.joint_q.assign(q.reshape(-1))
+        s0.joint_qd.assign(qd.reshape(-1))
+        s0.body_q.assign(bq.reshape(-1, 7))
+        s0.body_qd.assign(bqd.reshape(-1, 6))
+
+    @staticmethod
+    def _overflowed(out, bits) -> dict:
         """The grasps of ``out`` whose simulation overflowed a capacity (contacts or constraint rows dropped):
-        ``overflow`` (n,) int32, the :func:`capacity_overflow_bits` seen in the grasp's worlds; such a grasp is neither
-        stable nor a success, its failure naming the buffers (raise ``verify.contacts_per_world`` and the like)."""
-        n = len(out["success"])
-        bits = self._overflow.numpy().reshape(-1, self.rep)
-        bits = np.bitwise_or.reduce(bits, axis=1)[:n].astype(np.int32)
+        ``overflow`` (n,) int32 (``bits``), the :func:`capacity_overflow_bits` seen in the grasp's worlds while it
+        ran; such a grasp is neither stable nor a success, its failure naming the buffers (raise
+        ``verify.contacts_per_world`` and the like)."""
+        bits = np.asarray(bits, np.int32)
         res = {"overflow": bits}
         if bits.any():
             bad = bits != 0
@@ -870,7 +1012,7 @@ class MixedVerifier:
                        failure=failure_array(failure))
         return res
 
-    def _second_opinion(self, out, root_pos, root_quat, q) -> dict:
+    def _second_opinion(self, out, grasp_object, root_pos, root_quat, q) -> dict:
         """The grasps of ``out`` (this batch's verdicts) that succeed, re-simulated one at a time in MuJoCo C
         (:func:`cordex_warp.crosscheck.simulate_reference`, ``second_opinion_substeps`` per step): those it does
         not hold (unstable or ejected there) fail, their failure naming it. Returns ``second_opinion`` (n,) int8
@@ -882,12 +1024,12 @@ class MixedVerifier:
         failure = [str(f) for f in out["failure"]]
         asked = np.nonzero(success)[0]
         if len(asked):
-            ref = simulate_reference(self.hand, self.hand_usd, self.objects, self.grasp_object[:n][asked], root_pos[asked],
+            ref = simulate_reference(self.hand, self.hand_usd, self.objects, grasp_object[asked], root_pos[asked],
                                      root_quat[asked], q[asked], self.cfg, self.cfg.second_opinion_substeps, self.device,
                                      models=self._reference_models)
             held = ref["stable"] & ~ref["ejected"]
             opinion[asked] = np.where(held, OPINION_ACCEPTED, OPINION_REJECTED)
-            why = stability_failures(self.cfg, *_bad_directions(self.cfg, ref["displacement"], ref["rotation"]))
+            why = stability_failures(self.cfg, *_bad_directions(self.cfg, ref["displacement"], ref["rotation"], ref.get("pushed")))
             for i, j in enumerate(asked.tolist()):
                 if not held[i]:
                     success[j] = False
@@ -910,11 +1052,11 @@ class MixedVerifier:
             out[k] = arr.tolist() if first.dtype.kind == "U" else arr
         return out
 
-    def _judge(self, grasp_object, disp, rot, pen, finger_d, avoid_d) -> dict:
+    def _judge(self, grasp_object, disp, rot, pen, finger_d, avoid_d, pushed) -> dict:
         """:func:`judge` of each object's grasps (its designated fingers and regions), put back in batch order."""
         out = self._by_object(grasp_object, lambda o, sel: judge(
             self.cfg, self.hand.fingers, self.objects[o][1].designated_fingers, self.object_has_set[o], disp[sel], rot[sel], pen[sel],
-            finger_d[sel], avoid_d[sel]))
+            finger_d[sel], avoid_d[sel], pushed[sel]))
         out["failure"] = failure_array(out["failure"])
         return out
 
@@ -971,13 +1113,15 @@ def region_check(cfg: VerifyConfig, fingers, designated_fingers, has_functional:
     return finger_d, far, functional
 
 
-def _bad_directions(cfg: VerifyConfig, disp, rot) -> tuple[np.ndarray, np.ndarray]:
-    """(n, D) each: the directions in which the object moved too far (NaN counts as too far) or, if judged,
-    turned too far; and those in which it was thrown (:func:`ejections`, a subset)."""
+def _bad_directions(cfg: VerifyConfig, disp, rot, pushed=None) -> tuple[np.ndarray, np.ndarray]:
+    """(n, D) each: the directions pushed (``pushed``, default all) in which the object moved too far (NaN
+    counts as too far) or, if judged, turned too far; and those in which it was thrown (:func:`ejections`, a subset)."""
     bad_dir = ~(disp < cfg.max_displacement)
     if cfg.max_rotation_deg is not None:
         bad_dir |= ~(rot < cfg.max_rotation_deg)
-    return bad_dir, ejections(disp, cfg)
+    if pushed is not None:
+        bad_dir &= pushed
+    return bad_dir, ejections(disp, cfg, pushed)
 
 
 def stability_failures(cfg: VerifyConfig, bad_dir, thrown) -> list[str]:
@@ -994,12 +1138,15 @@ def stability_failures(cfg: VerifyConfig, bad_dir, thrown) -> list[str]:
     return out
 
 
-def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pen, finger_d, avoid_d) -> dict:
+def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pen, finger_d, avoid_d, pushed=None) -> dict:
     """Per-grasp results (the module docstring's arrays, less ``grasp_index``) from what a batch measured:
     ``disp``, ``rot`` (n, D) per direction, ``pen`` (n,), ``finger_d`` (n, F) per hand finger (``fingers``),
-    ``avoid_d`` (n,); ``has_set``: whether the object has a functional region, an avoidance region (and a surface)."""
+    ``avoid_d`` (n,), ``pushed`` (n, D) the directions pushed (default all: verify.early_exit leaves a grasp's
+    directions after its first failed one unpushed); ``has_set``: whether the object has a functional region, an
+    avoidance region (and a surface)."""
     n = len(disp)
-    bad_dir, thrown = _bad_directions(cfg, disp, rot)
+    pushed = np.ones(np.shape(disp), bool) if pushed is None else np.asarray(pushed, bool)
+    bad_dir, thrown = _bad_directions(cfg, disp, rot, pushed)
     stable, ejected = ~bad_dir.any(axis=1), thrown.any(axis=1)
     why_unstable = stability_failures(cfg, bad_dir, thrown)
     finger_d, far, functional = region_check(cfg, fingers, designated_fingers, has_set[SET_FUNCTIONAL], finger_d)
@@ -1022,7 +1169,8 @@ def judge(cfg: VerifyConfig, fingers, designated_fingers, has_set, disp, rot, pe
     return {"success": stable & ~ejected & functional & ~avoid & pen_ok, "stable": stable, "functional": functional, "avoid_contact": avoid,
             "displacement": disp, "rotation": rot, "penetration": pen.astype(np.float64), "finger_distance": finger_d,
             "avoid_distance": avoid_d.astype(np.float64), "failure": failure_array(failure),
-            "ejected": ejected, "second_opinion": np.full(n, OPINION_NONE, np.int8)}  # asked afterwards, if at all
+            "ejected": ejected, "second_opinion": np.full(n, OPINION_NONE, np.int8),  # asked afterwards, if at all
+            "pushed": pushed}
 
 
 # ----------------------------------------------------------------------------------- job
@@ -1037,6 +1185,8 @@ class VerifyResults:
     def __post_init__(self):
         if "second_opinion" not in self.arrays and "success" in self.arrays:  # verdicts made without one: none asked
             self.arrays["second_opinion"] = np.full(len(self.arrays["success"]), OPINION_NONE, np.int8)
+        if "pushed" not in self.arrays and "displacement" in self.arrays:  # made without verify.early_exit: all pushed
+            self.arrays["pushed"] = np.ones(np.shape(self.arrays["displacement"]), bool)
 
     def __len__(self) -> int:
         return len(self.arrays["success"])
@@ -1057,12 +1207,12 @@ class VerifyResults:
 
     @staticmethod
     def load(path: str) -> "VerifyResults":
-        v1 = RESULT_ARRAYS[:-2]  # version 1 had no "ejected", versions 1 and 2 no "second_opinion"
+        v1 = RESULT_ARRAYS[:-3]  # version 1 had no "ejected", versions 1 and 2 no "second_opinion", 1-3 no "pushed"
         meta, arrays = load_npz_with_meta(path, v1, FORMAT, VERSION, "verification results")
         version = int(meta.get("version", 0))
         try:
             with np.load(path, allow_pickle=False) as z:
-                for key, since in (("ejected", 2), ("second_opinion", 3)):
+                for key, since in (("ejected", 2), ("second_opinion", 3), ("pushed", 4)):
                     if version >= since:
                         if key not in z.files:
                             raise CordexError(path, f"verification results lack the array {key}")
@@ -1130,6 +1280,21 @@ def pack_sets(sizes, batch: int) -> list[list[int]]:
         groups[-1].append(i)
         total += int(n)
     return groups
+
+
+def world_objects(grasp_object, worlds: int) -> np.ndarray:
+    """The objects of a model's worlds for a batch of grasps on objects ``grasp_object`` (n,) (0 .. k - 1, each
+    used) run in turn on ``worlds`` worlds (at least one per object, at most one per grasp): each object's share
+    in proportion to its grasps (largest remainder), its worlds consecutive."""
+    counts = np.bincount(np.asarray(grasp_object, np.int64))
+    n, k = int(counts.sum()), len(counts)
+    total = min(max(int(worlds), k), n)
+    alloc = np.maximum(1, (total * counts) // n)
+    while alloc.sum() < total:  # the object with the most grasps per world takes the next world
+        alloc[np.argmax(np.where(alloc < counts, counts / alloc, -1.0))] += 1
+    while alloc.sum() > total:  # the 1-world minimum overshot: take from the best served
+        alloc[np.argmax(np.where(alloc > 1, alloc / counts, -1.0))] -= 1
+    return np.repeat(np.arange(k), alloc)
 
 
 def default_batch(device) -> int:
@@ -1241,7 +1406,7 @@ def verify_shard(ctx, shard, settings) -> dict:
     grasp = {key: np.concatenate(rows[key]) for key in ("root_pos", "root_quat", "q")}
     where = {(k, i): j for j, (k, i) in enumerate(zip(rows["set"], rows["index"]))}  # (set, grasp index) -> row
     rec = {where[(k, int(i))]: (k, int(i)) for k, s in enumerate(a["sets"]) for i in s.get("record") or []}
-    parts, t_sim, t_build, v, v_key = [], 0.0, 0.0, None, None
+    parts, t_sim, t_build, v, v_key, most_worlds = [], 0.0, 0.0, None, None, 0
     if cfg.backend == Backend.MUJOCO_WARP:  # MuJoCo's own contacts: each batch holds one object's grasps
         chunks = [g[i:i + batch] for o in dict.fromkeys(slot.tolist()) for g in [np.nonzero(slot == o)[0]]
                   for i in range(0, len(g), batch)]
@@ -1249,16 +1414,20 @@ def verify_shard(ctx, shard, settings) -> dict:
         chunks = [np.arange(c, min(c + batch, len(slot))) for c in range(0, len(slot), batch)]
     for rows_c in chunks:
         used = list(dict.fromkeys(slot[rows_c].tolist()))  # this batch's objects, in order of first use
-        key = tuple(slot[rows_c].tolist())
+        local = np.array([used.index(o) for o in slot[rows_c].tolist()], np.int64)
+        # the worlds' objects: one world per grasp, or verify.worlds running the grasps in turn
+        turns = cfg.worlds is not None and cfg.mode == VerifyMode.SEQUENCE and cfg.worlds < len(rows_c)
+        wo = world_objects(local, cfg.worlds) if turns else local
+        key = (tuple(used), tuple(wo.tolist()))
         if key != v_key:
             v = None  # free the last model first
             t = time.perf_counter()
-            v = MixedVerifier(hand, hand_usd, [objects[o][:2] for o in used], [used.index(o) for o in key], cfg, device)
+            v = MixedVerifier(hand, hand_usd, [objects[o][:2] for o in used], wo, cfg, device)
             t_build += time.perf_counter() - t
-            v_key = key
+            v_key, most_worlds = key, max(most_worlds, v.worlds)
         want = [j for j, r in enumerate(rows_c.tolist()) if r in rec]
         t = time.perf_counter()
-        res = v.run(grasp["root_pos"][rows_c], grasp["root_quat"][rows_c], grasp["q"][rows_c], record=want)
+        res = v.run(grasp["root_pos"][rows_c], grasp["root_quat"][rows_c], grasp["q"][rows_c], record=want, grasp_object=local)
         t_sim += time.perf_counter() - t
         for j, recd in res.pop("recordings", {}).items():
             k, gi = rec[int(rows_c[j])]
@@ -1282,7 +1451,7 @@ def verify_shard(ctx, shard, settings) -> dict:
         r.save(out)
         for key, n in r.counts().items():
             counts[key] = counts.get(key, 0) + n
-    return {**counts, "objects": [o[2] for o in objects], "batches": len(parts), "simulate_seconds": round(t_sim, 4),
+    return {**counts, "objects": [o[2] for o in objects], "batches": len(parts), "worlds": most_worlds, "simulate_seconds": round(t_sim, 4),
             "build_seconds": round(t_build, 4), "ejection_bound_m": [round(float(b), 6) for b in ejection_bound(cfg)]}
 
 
@@ -1385,6 +1554,8 @@ def verify_grasp_set(grasps_path: str, out: str, cfg: VerifyConfig | None = None
     return {**merged.counts(), "out": out, "simulated": simulated, "resumed": n - simulated, "batches": len(shards),
             "device": str(device), "grasps_per_s": round(simulated / sim, 2) if sim > 0 else None,
             "seconds": round(time.perf_counter() - t0, 3), "simulate_seconds": round(sim, 3),
+            # the largest model's worlds (verify.worlds: fewer than a batch's grasps run them in turn)
+            "worlds": max((res.summaries[k].get("worlds", 0) for k in res.ran_keys), default=0) or None,
             "ejection_bound_m": merged.meta["ejection_bound"],
             "recordings": [os.path.join(rec_dir, f"grasp_{i:05d}.npz") for i in rec]}
 

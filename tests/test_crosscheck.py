@@ -76,7 +76,7 @@ def test_a_planted_mismatch_is_reported_with_its_grasp(verified, tmp_path, devic
     d = {x["grasp_index"]: x for x in s["disagreements"]}
     assert 2 in d and d[2]["batched_stable"] and not d[2]["reference_stable"]
     assert "does not match their own displacements" in d[2]["reason"]
-    assert max(d[2]["reference_displacement_mm"]) > 20.0  # nothing holds the bar
+    assert max(x for x in d[2]["reference_displacement_mm"] if x is not None) > 20.0  # nothing holds the bar (null: not pushed)
     assert s["stable"]["batched_only"] >= 1
     assert "     2 " in format_report(s)
 

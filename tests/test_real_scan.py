@@ -84,4 +84,5 @@ def test_adapted_grasps_on_the_scan_touch_the_trigger_and_verify(scan_usd, hands
     on_trigger = np.all(res["finger_distance"][:, designated] <= cfg.functional_epsilon, axis=1)
     np.testing.assert_array_equal(res["functional"], on_trigger)
     assert np.all(res["success"] <= (res["stable"] & res["functional"] & ~res["ejected"]))
-    assert np.all(np.isfinite(res["displacement"][:n]) | res["ejected"][:n, None])
+    # measured wherever pushed (a non-finite displacement is a diverged simulation, counted as ejected)
+    assert np.all(np.isfinite(res["displacement"][:n]) | res["ejected"][:n, None] | ~res["pushed"][:n])

@@ -97,7 +97,7 @@ def _variants(h):
 
 
 @pytest.mark.parametrize("name", ["inspire", "shadow"])
-def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands, exported, bar, name, device):
+def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands, exported, bar, name, device, on_cpu):
     from cordex_warp.verify import Verifier
 
     h = hands[name]
@@ -113,11 +113,22 @@ def test_good_grasp_holds_in_all_six_directions_opened_or_moved_away_fails(hands
     assert r["failure"][1].startswith("unstable") and r["failure"][2].startswith("unstable")
     # an untouched free object under 0.5 x mass N for 100 steps of 10 ms moves 0.25 m along the first push
     assert r["displacement"][2, 0] == pytest.approx(0.5 * 0.5 * 1.0 ** 2, rel=0.1)
-    # ... and, carried on by the later pushes, stays within their reach: never ejected, as neither grasp is
+    # a grasp that failed a push is pushed no more (verify.early_exit): the held one took all six
+    assert r["pushed"][0].all() and r["pushed"][2].tolist() == [True] + [False] * 5
+    assert np.isnan(r["displacement"][2, 1:]).all() and not r["ejected"].any()
+    # the whole protocol (early_exit off): the same verdicts; the held grasp's numbers are the same, and the untouched
+    # bar, carried on by the later pushes, stays within their reach: never ejected, as neither grasp is
     from cordex_warp.verify import VerifyConfig, ejections
 
-    assert np.all(r["displacement"][2] > 0.2) and not r["ejected"].any()
-    np.testing.assert_array_equal(r["ejected"], ejections(r["displacement"], VerifyConfig()).any(axis=1))
+    full = Verifier(h, exported[(name, "usd")], bar[1], bar[0], 3, VerifyConfig(early_exit=False), device=device).run(rp, rq, q)
+    for k in ("success", "stable", "functional", "ejected"):
+        np.testing.assert_array_equal(full[k], r[k], err_msg=k)
+    # the failures name the directions pushed: all six in full, the first alone here
+    assert full["failure"][2].startswith("unstable:+x,+y,+z,-x,-y,-z") and r["failure"][2].startswith("unstable:+x;")
+    assert full["pushed"].all()
+    assert_same_results({"d": full["displacement"][0]}, {"d": r["displacement"][0]}, on_cpu)
+    assert np.all(full["displacement"][2] > 0.2) and not full["ejected"].any()
+    np.testing.assert_array_equal(full["ejected"], ejections(full["displacement"], VerifyConfig()).any(axis=1))
     assert r["penetration"][2] == 0.0 and r["penetration"][0] < 0.01
     # the held bar barely moves while the hand closes; the untouched one is not moved by the closing at all
     assert r["closing_displacement"][0] < 0.005 and r["closing_displacement"][2] < 1e-6
@@ -236,9 +247,19 @@ def test_result_of_a_grasp_does_not_depend_on_its_batch(hands, exported, bar, de
     # a padded, shorter batch on the same model: the same numbers again
     again = mixed.run(rp[:1], rq[:1], q[:1])
     assert_same_results(grasp(again, 0), grasp(alone, 0), on_cpu, keys=("displacement",), cpu_atol=1e-6)
+    # more grasps than worlds: one world runs the three in turn, each taking it as the last leaves it (the
+    # opened hand and the moved-away one after their first push), with the numbers of a world each
+    one = Verifier(h, exported[("inspire", "usd")], bar[1], bar[0], 1, cfg, device)
+    assert one.worlds == 1
+    turn = one.run(rp[[2, 0, 1]], rq[[2, 0, 1]], q[[2, 0, 1]])
+    for k in ("success", "stable", "functional", "failure", "pushed"):
+        np.testing.assert_array_equal(turn[k], together[k], err_msg=k)
+    for i in range(3):
+        assert_same_results(grasp(turn, i), grasp(together, i), on_cpu, cpu_atol=1e-6)
+    assert turn["pushed"][1].all() and turn["pushed"][[0, 2]].sum(axis=1).max() < 6  # the short pushes take a few to fail
     # on a GPU every step replays the CUDA graph recorded at a model's first step (the second run
     # of the same model too); the CPU steps with plain launches
-    steps = 3 * (cfg.close_steps + len(cfg.directions) * cfg.push_steps)
+    steps = 3 * (cfg.close_steps + len(cfg.directions) * cfg.push_steps) + 3 * cfg.close_steps + 8 * cfg.push_steps
     assert (len(replays) == 0) if on_cpu else (len(replays) >= steps)
 
 
@@ -385,6 +406,26 @@ def _cli(*args, code=0):
     return r
 
 
+def test_fewer_worlds_than_grasps_run_them_in_turn_with_the_same_results(hands, bar, tmp_path, device, on_cpu):
+    """``verify.worlds``: a model of two worlds runs three grasps, the third taking the world the opened hand's
+    grasp leaves after failing a push while the held one is still being pushed in the other world (blocks of
+    equal closing and push steps, each world at its own phase); every number as with a world per grasp."""
+    from cordex_warp.verify import load_results, world_objects
+
+    assert world_objects([0, 0, 0, 1, 1, 2], 3).tolist() == [0, 1, 2]  # at least one world per object
+    assert world_objects([0] * 10 + [1] * 2, 4).tolist() == [0, 0, 0, 1]  # in proportion to the grasps
+    assert world_objects([0, 0, 1], 10).tolist() == [0, 0, 1]  # at most one per grasp
+    h = hands["inspire"]
+    gp = _grasp_file(tmp_path / "g.npz", h, bar[1], *_variants(h))
+    steps = ["--close-steps", 40, "--push-steps", 40, "--device", device]
+    _cli("verify", gp, "--out", tmp_path / "each.npz", *steps)
+    _cli("verify", gp, "--out", tmp_path / "two.npz", *steps, "--worlds", 2)
+    (_, a), (mb, b) = load_results(str(tmp_path / "each.npz")), load_results(str(tmp_path / "two.npz"))
+    assert mb["protocol"]["worlds"] == 2 and a["pushed"][0].all() and not a["pushed"][1:].all(axis=1).any()
+    assert a["success"].tolist() == [True, False, False]
+    assert_same_results(a, b, on_cpu)
+
+
 def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path, device, on_cpu):
     from cordex_warp.verify import VerifyConfig, load_results, verify_grasp_set
 
@@ -428,7 +469,7 @@ def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path,
 
     cfg = VerifyConfig(**SHORT)
     assert a["ejected"].dtype == bool and a["ejected"].shape == (3,)
-    np.testing.assert_array_equal(a["ejected"], ejections(a["displacement"], cfg).any(axis=1))
+    np.testing.assert_array_equal(a["ejected"], ejections(a["displacement"], cfg, a["pushed"]).any(axis=1))
     np.testing.assert_allclose(ma["ejection_bound"], ejection_bound(cfg))
     assert s["ejected"] == full["ejected"] == int(a["ejected"].sum())
     np.testing.assert_allclose(full["ejection_bound_m"], ejection_bound(cfg))
@@ -437,7 +478,9 @@ def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path,
 
     rec = s["recordings"][0]
     with np.load(rec) as z:
-        assert z["link_pose"].shape == (SHORT["close_steps"] + 6 * SHORT["push_steps"] + 1, h.num_links, 7)
+        # the opened hand's grasp, recorded until it failed a push (verify.early_exit)
+        pushes = int(a["pushed"][1].sum())
+        assert 1 <= pushes < 6 and z["link_pose"].shape == (SHORT["close_steps"] + pushes * SHORT["push_steps"] + 1, h.num_links, 7)
         np.testing.assert_allclose(z["object_pose"][0], [0, 0, 0, 1, 0, 0, 0], atol=1e-5)  # starts in the grasp frame
         np.testing.assert_allclose(z["link_pose"][0, 0, :3], -PLACEMENT["inspire"][0], atol=1e-5)
     view = build_view(rec)
@@ -727,9 +770,15 @@ def test_verify_job_batches_span_objects_and_resumes_with_the_same_results(hands
     out = {}
     for b in (1, 3, 6):
         s = verify_grasp_set(gp, str(tmp_path / f"b{b}.npz"), cfg, device=device, batch=b)
-        assert s["batches"] == -(-6 // b) and s["grasps"] == 6 and s["simulated"] == 6
+        assert s["batches"] == -(-6 // b) and s["grasps"] == 6 and s["simulated"] == 6 and s["worlds"] == b
         out[b] = load_results(str(tmp_path / f"b{b}.npz"))
-    for b in (3, 6):
+    # all six in one batch on a world per object, each world running its object's two grasps in turn
+    import dataclasses
+
+    s = verify_grasp_set(gp, str(tmp_path / "w3.npz"), dataclasses.replace(cfg, worlds=3), device=device, batch=6)
+    assert s["batches"] == 1 and s["simulated"] == 6 and s["worlds"] == 3
+    out["w3"] = load_results(str(tmp_path / "w3.npz"))
+    for b in (3, 6, "w3"):
         assert_same_results({k: out[b][1][k] for k in RESULT_KEYS}, {k: out[1][1][k] for k in RESULT_KEYS}, on_cpu)
         assert [o["designated_fingers"] for o in out[b][0]["objects"]] == [["thumb", "index"], ["thumb", "index"], ["thumb"]]
     np.testing.assert_array_equal(out[3][1]["grasp_index"], np.arange(6))
