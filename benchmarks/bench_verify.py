@@ -162,6 +162,8 @@ def main():
             worlds = extra.get("worlds", 1)
             if not isinstance(worlds, int) or isinstance(worlds, bool) or not 1 <= worlds <= args.grasps:
                 raise ValueError(f"--variants: worlds must be a whole number from 1 to --grasps ({args.grasps}), not {worlds!r}")
+            if "worlds" in extra and args.mode == "parallel":
+                raise ValueError("--variants: worlds runs grasps in turn, which only sequence mode does")
             from_dict(VerifyConfig, {"mode": args.mode, **args.verify, **{k: v for k, v in extra.items() if k != "worlds"}},
                       "--verify / --variants")
     except (ValueError, TypeError, CordexError) as e:

@@ -105,7 +105,8 @@ def draw_sample(success: np.ndarray, n: int, seed: int, stratify: bool = True) -
 
 
 def _mm(metres) -> list:
-    """Millimetres, 2 decimals; None where not finite (a diverged simulation), so the dict is strict JSON."""
+    """Millimetres, 2 decimals; None where not finite (a diverged simulation, or a direction not pushed after a
+    failed one: verify.early_exit), so the dict is strict JSON."""
     return [round(float(x) * 1000, 2) if np.isfinite(x) else None for x in np.asarray(metres, np.float64)]
 
 
@@ -179,7 +180,8 @@ def simulate_reference(hand, hand_usd: str, objects, grasp_object, root_pos, roo
     """Grasps re-simulated one at a time in MuJoCo C (its own contacts) under ``protocol`` with
     ``substeps`` per step (:func:`reference_config`): ``objects`` ``(object_usd, asset)`` pairs,
     ``grasp_object[i]`` the object of grasp ``i``. Returns per grasp ``displacement`` (n, D) m,
-    ``rotation`` (n, D) degrees (``protocol.directions`` order), ``stable``, ``ejected`` (n,) as the
+    ``rotation`` (n, D) degrees (``protocol.directions`` order; NaN where not pushed), ``pushed`` (n, D),
+    ``stable``, ``ejected`` (n,) as the
     protocol judges them, and ``runs_per_grasp``; ``log(i, stable)`` hears each grasp. ``models``, a dict
     the caller keeps, holds the MuJoCo C models built (by object file) for the next call."""
     from .verify import Verifier

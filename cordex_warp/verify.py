@@ -66,7 +66,10 @@ grasp that moved (or, if judged, turned) too far in a push is pushed no more, si
 or succeed; its later directions hold NaN displacement and rotation, its failure names the direction it failed
 in, and ``ejected`` and ``avoid_contact`` see only the pushes made. Older files read as every direction pushed.
 In sequence mode a batch's worlds are slots: a model of fewer worlds than grasps runs them in turn, a world
-taking its object's next grasp as the last leaves it (:meth:`MixedVerifier.run`).
+taking its object's next grasp as the last leaves it (where ``close_steps`` equals ``push_steps``, else once
+every world is free; :meth:`MixedVerifier.run`). Verdicts and numbers do not depend on the batching, with one
+exception: the contact buffers are shared by a batch's worlds, so which grasps an overflow fails depends on
+which ran beside them (an early exit or other neighbours change that only where a buffer fills).
 :meth:`MixedVerifier.run` also returns, not saved: ``start_opening`` (N, dof), the fraction each joint
 started opened; ``grasp_finger_distance`` (N, F) m, each finger to the functional region at the grasp
 as given, before any step, and ``functional_at_grasp`` (N,) bool, the functional check there (beside
@@ -193,9 +196,9 @@ class VerifyConfig:
     # A grasp that has failed a push can no longer be stable or succeed: simulating its other pushes only costs
     # (benchmarks/NOTES_verify.md, "Early exit")
     early_exit: bool = setting(True, cli=False, help="sequence mode: a grasp whose object moved (or, if judged, turned) too far "
-                               "in a push is not pushed again: its object is taken out of the hand's reach and its later "
-                               "directions are not measured (displacement and rotation NaN, pushed false); verdicts as "
-                               "without, but ejected and avoid_contact see only the pushes made")
+                               "in a push is not pushed again (its world takes the next grasp, or its object is put out of the "
+                               "hand's reach): its later directions are not measured (displacement and rotation NaN, pushed "
+                               "false); verdicts as without, but ejected and avoid_contact see only the pushes made")
     # A hand that starts deeper than 3 mm (about 40 % of the thinnest fingertip's radius) passes through
     # the object rather than touching it: such starts trap the object in the simulation (opened hands
     # then "hold" it; benchmarks/NOTES_verify.md)
@@ -237,7 +240,8 @@ class VerifyConfig:
     batch: int | None = setting(None, min=1, help="grasps per batch, spanning objects (none: 4096 on a GPU, 128 on the CPU)")
     worlds: int | None = setting(None, min=1, help="sequence mode: worlds of a batch's model (none: one per grasp); fewer run "
                                  "the batch's grasps in turn, a world taking its object's next grasp as the last leaves it "
-                                 "(at least one world per object)")
+                                 "(with close_steps equal to push_steps; otherwise once every world is free; at least one "
+                                 "world per object)")
     second_opinion: bool = setting(False, cli=False, help="re-simulate every grasp the batch accepts in MuJoCo C (its own "
                                    "contacts, one grasp at a time): a grasp succeeds only if both simulators hold it")
     second_opinion_substeps: int = setting(8, min=1, cli=False, help="MuJoCo C substeps per step of the second opinion "
@@ -445,8 +449,9 @@ class MixedVerifier:
     (``overflow``). Consecutive worlds of one object are one replication of a model of the
     hand and that object (a batch of one object is one replication, and verifies as before, bit for bit).
 
-    Build once, call :meth:`run` for every batch of up to ``num_grasps`` grasps; a shorter batch
-    fills the first worlds, and the others hold the hand ``PAD_DISTANCE`` from their object.
+    Build once, call :meth:`run` for every batch: up to ``num_grasps`` grasps fill the first worlds (the
+    others hold the hand ``PAD_DISTANCE`` from their object); in sequence mode a batch may hold more, which
+    the worlds run in turn (:meth:`run`).
     """
 
     def __init__(self, hand, hand_usd: str, objects, grasp_object, cfg: VerifyConfig | None = None, device=None):
@@ -473,7 +478,8 @@ class MixedVerifier:
                 raise CordexError(p, "object has no mass")
         cpu = cfg.backend == "mujoco_cpu"
         if cpu and self.worlds != 1:
-            raise CordexError("verify", "the mujoco_cpu backend simulates one world: use batches of one grasp")
+            raise CordexError("verify", "the mujoco_cpu backend simulates one world: use one world (batches of one grasp, "
+                                        "or verify.worlds 1 for the grasps of one object)")
         # (world,) the object of each world: a grasp's worlds (one per direction in parallel mode) are consecutive
         self.world_object = np.repeat(self.grasp_object, self.rep)
         # (world, 3) each world's object's centre of mass in its frame (verify.closing=toward_object closes towards it)
@@ -922,6 +928,9 @@ class MixedVerifier:
         T[:, t.joint_coord] = q_target
         T = T.astype(np.float32)
         warm = getattr(getattr(self.solver, "mjw_data", None), "qacc_warmstart", None)
+        mj_data = getattr(self.solver, "mj_data", None)  # MuJoCo C (mujoco_cpu): one world, its own warm start
+        if mj_data is not None and len(worlds):
+            mj_data.qacc_warmstart[:] = 0.0
         if first:
             for st in self.states:
                 st.joint_q.assign(sc.joint_q)
@@ -933,8 +942,9 @@ class MixedVerifier:
                 warm.zero_()
         elif len(worlds):
             s0 = self.states[0]
+            # the overflows the world saw while it waited (shared buffers flag every world) are not this grasp's
             for arr, src in ((s0.joint_q, sc.joint_q), (s0.body_q, sc.body_q), (s0.joint_qd, None), (s0.body_qd, None),
-                             (self.control.joint_target_q, T), (warm, None)):
+                             (self.control.joint_target_q, T), (warm, None), (self._overflow, None)):
                 if arr is None:
                     continue
                 host = arr.numpy()
@@ -1079,8 +1089,8 @@ class Verifier(MixedVerifier):
     """A batched Newton verification model for one hand, one object and a fixed number of grasps
     (a :class:`MixedVerifier` whose worlds all hold ``asset``).
 
-    Build once, call :meth:`run` for every batch of up to ``num_grasps`` grasps (shorter batches
-    are padded; padding never changes the other worlds' results).
+    Build once, call :meth:`run` for every batch (shorter batches are padded; padding never changes the
+    other worlds' results; in sequence mode longer ones run in turn on the ``num_grasps`` worlds).
     """
 
     def __init__(self, hand, hand_usd: str, object_usd: str, asset, num_grasps: int, cfg: VerifyConfig | None = None,
