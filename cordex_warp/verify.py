@@ -255,6 +255,9 @@ class VerifyConfig:
             self.max_penetration = None
         if self.second_opinion and self.backend == Backend.MUJOCO_CPU:
             raise CordexError("verify.second_opinion", "asks MuJoCo C again: it has nothing to add to backend mujoco_cpu")
+        if self.worlds is not None and self.mode == VerifyMode.PARALLEL:
+            raise CordexError("verify.worlds", "runs a batch's grasps in turn, which only sequence mode does (parallel mode "
+                                               "gives each grasp a world per direction)")
         if self.closing == Closing.TOWARD_OBJECT and self.open_clearance is not None:
             raise CordexError("verify.open_clearance", "opens the closing chains only; it does not combine with "
                                                        "closing=toward_object, which opens every joint")
@@ -866,11 +869,8 @@ class MixedVerifier:
             self.force.assign((quat_rotate(quat_conj(self._w["rq"]), e) * magnitude).astype(np.float32))
             self._steps(cfg.push_steps if pushing.any() else cfg.close_steps, hook)
             done = self._harvest(slot, phase, pushing, active & ~pushing, k_dir, g, early)
-            if done.any():
-                bits = self._overflow.numpy()
-                np.bitwise_or.at(g["overflow"], slot[done], bits[done])
-                bits[done] = 0
-                self._overflow.assign(bits)
+            if done.any():  # (a world's flags are cleared when it starts its next grasp)
+                np.bitwise_or.at(g["overflow"], slot[done], self._overflow.numpy()[done])
                 hook_worlds = {w: i for w, i in hook_worlds.items() if not done[w]}
                 slot[done] = -1
                 released = done & (not parallel)
@@ -1426,7 +1426,7 @@ def verify_shard(ctx, shard, settings) -> dict:
         used = list(dict.fromkeys(slot[rows_c].tolist()))  # this batch's objects, in order of first use
         local = np.array([used.index(o) for o in slot[rows_c].tolist()], np.int64)
         # the worlds' objects: one world per grasp, or verify.worlds running the grasps in turn
-        turns = cfg.worlds is not None and cfg.mode == VerifyMode.SEQUENCE and cfg.worlds < len(rows_c)
+        turns = cfg.worlds is not None and cfg.worlds < len(rows_c)
         wo = world_objects(local, cfg.worlds) if turns else local
         key = (tuple(used), tuple(wo.tolist()))
         if key != v_key:

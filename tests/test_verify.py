@@ -516,6 +516,8 @@ def test_verify_bad_inputs_fail_cleanly(hands, bar, tmp_path, device):
     bp = _grasp_file(tmp_path / "b.npz", h, str(broken), rp, rq, q)
     assert "broken.usda" in _cli("verify", bp, "--out", tmp_path / "r.npz", "--device", device, code=2).output
     assert "out of range" in _cli("verify", gp, "--out", tmp_path / "r.npz", "--record", "7", "--device", device, code=2).output
+    r = _cli("verify", gp, "--out", tmp_path / "r.npz", "--mode", "parallel", "--worlds", 2, "--device", device, code=2)
+    assert r.output.startswith("error: verify.worlds") and len(r.output.strip().splitlines()) == 1, r.output
     assert not os.path.exists(tmp_path / "r.npz")
     with pytest.raises(CordexError):
         from cordex_warp.verify import VerifyConfig
