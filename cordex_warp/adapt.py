@@ -40,6 +40,7 @@ from .transforms import axis_angle_quat, mat_to_quat, quat_to_mat, rotation_betw
 # without interpenetrating) but fewer grasps hold (Inspire 62 -> 50 of 216, Shadow 60 -> 36 of 192).
 DEFAULT_WEIGHTS = {"prior": 1.0e5, "stab": 1000.0, "aux": 3000.0, "joint": 10.0, "pen": 3000.0, "spen": 10.0, "fc": 0.0, "pre": 0.0,
                    "touch": 0.0, "sqz": 0.0}
+PALM_CLEARANCE = 0.02  # m: a power-grasp start's palm target at least this far from every finger's target
 DEFAULT_ALPHA = 2.0e-4  # m^2: a 90 degree normal mismatch costs as much as a 1.4 cm offset
 
 
@@ -70,6 +71,14 @@ class AdaptConfig:
     init_lift: float = setting(0.005, min=0, cli=False, help="metres: the start is lifted this far off the surface")
     joint_jitter: float = setting(0.1, min=0, cli=False, help="radians: noise on the pre-shape's joints")
     init_candidates: int = setting(16, min=1, cli=False, help="starts tried per grasp; the one of lowest energy is optimised")
+    # Measured (benchmarks/NOTES_adapt.md, "Power starts"): with designated_weight 4, Inspire 30 -> 39 and Shadow
+    # 18 -> 25 of 72 on the default objects; see there for the held-out objects
+    init_palm: float = setting(0.5, min=0, max=1, cli=False,
+                               help="fraction of the starts tried per grasp that also put the palm on the object (a power "
+                                    "grasp): where the ray from the centre of the other fingers' targets along minus their "
+                                    "mean normal leaves the object, facing it; with pre-shapes closed by init_palm_close")
+    init_palm_close: tuple[float, ...] = setting((0.3, 0.9), cli=False,
+                                                 help="power-grasp starts: the open pose closed by a fraction in this range")
     close_gap: float | None = setting(0.0005, min=0, cli=False, help="metres: after optimising, close every finger until "
                                       "within this of the surface (none: off)")
     close_step: float = setting(0.002, min=0, min_exclusive=True, cli=False, help="radians: the smallest closing step")
@@ -102,9 +111,9 @@ class AdaptConfig:
     squeeze_floor: float = setting(0.001, min=0, min_exclusive=True, cli=False,
                                    help="metres: added to the sum of the fingers' pushes in the squeeze term's denominator")
     alpha: float = setting(DEFAULT_ALPHA, min=0, cli=False, help="m^2: weight of the normal mismatch in the contact prior")
-    designated_weight: float = setting(1.0, min=0, min_exclusive=True, cli=False,
+    designated_weight: float = setting(4.0, min=0, min_exclusive=True, cli=False,
                                        help="the contact prior of each object's designated fingers counts this many times "
-                                            "that of the other fingers with targets")
+                                            "that of the other fingers with targets (where no other finger has one: 1)")
     # A demonstration's five-finger layout may be out of the robot hand's reach together (the aerosol can's:
     # index on the actuator, the others 6-13 cm lower): with a quadratic prior the hand settles between
     # the targets and the designated finger misses its region. Measured (benchmarks/NOTES_adapt.md, 8
@@ -121,8 +130,10 @@ class AdaptConfig:
 
     def __post_init__(self):
         validate(self)
-        if len(self.init_close) != 2 or not 0 <= self.init_close[0] <= self.init_close[1] <= 1:
-            raise CordexError("adapt.init_close", "needs two fractions 0 <= a <= b <= 1")
+        for name in ("init_close", "init_palm_close"):
+            v = getattr(self, name)
+            if len(v) != 2 or not 0 <= v[0] <= v[1] <= 1:
+                raise CordexError(f"adapt.{name}", "needs two fractions 0 <= a <= b <= 1")
         bad = [s for s in self.contact_segments if s not in SEGMENTS]
         if bad or not self.contact_segments:
             raise CordexError("adapt.contact_segments", f"choose among {', '.join(SEGMENTS)}")
@@ -193,7 +204,10 @@ class Adapter:
         designated = np.zeros(pos.shape[:2], bool)  # (O, F)
         for o, a in enumerate(self.assets):
             designated[o, [hand.fingers.index(f) for f in a.designated_fingers if f in hand.fingers]] = True
-        self.cand_weight = np.where(designated, self.cfg.designated_weight, 1.0)  # (O, F) prior weight per object and finger
+        # (O, F) prior weight per object and finger: the designated fingers' counts more than the other fingers' with
+        # targets; where no other finger has a target (contacts from the regions, a pinch) there is nothing to outweigh
+        others = ((count > 0) & ~designated).any(1, keepdims=True)
+        self.cand_weight = np.where(designated & others, self.cfg.designated_weight, 1.0)
         # (O, F) m^2: the robust scale of each finger's prior (0: quadratic; the designated fingers' always)
         self.cand_scale = np.where(designated, 0.0, 0.0 if self.cfg.prior_scale is None else self.cfg.prior_scale ** 2)
         self.model = EnergyModel.build(hand, self.hand_arrays, self.objects, pos, nrm, self.weights, self.cfg.alpha, self.cand_weight,
@@ -216,8 +230,12 @@ class Adapter:
         surface normals: a least-squares rigid fit (Kabsch) of pad points and pad-normal offsets
         to target points and normal offsets when two or more fingers have targets; for one finger
         the pad is aligned and the roll about the normal is random; without targets the palm faces
-        the object from a random direction. The start of lowest energy (penetration included)
-        is kept, lifted ``init_lift`` off the surface.
+        the object from a random direction. With two or more targets, the last ``init_palm`` of the
+        starts are power grasps: the fit also puts the palm's centre, facing the surface, where the
+        object is left by the ray from the centre of the targets of the fingers other than the thumb
+        along minus their mean normal (the far side of a handle whose front the fingers hold), with a
+        more closed pre-shape (``init_palm_close``). The start of lowest energy (penetration
+        included) is kept, lifted ``init_lift`` off the surface.
         """
         h, cfg = self.hand, self.cfg
         rng = np.random.default_rng(cfg.seed)
@@ -249,6 +267,19 @@ class Adapter:
         R = np.zeros((n, M, 3, 3))
         t = np.zeros((n, M, 3))
         lift = np.zeros((n, M, 3))
+        # power-grasp starts: the last mp of each grasp's starts, their pre-shapes, the palm's centre and normal
+        mp = int(round(cfg.init_palm * M))
+        pfracs = np.linspace(cfg.init_palm_close[0], cfg.init_palm_close[1], len(fracs))
+        qpalm = np.clip(h.open_pose + pfracs[:, None] * h.close_direction * (h.upper - h.lower), h.lower, h.upper)
+        ppads, ppad_n = h.points_numpy(np.zeros((len(fracs), 3)), eye, qpalm, "fingertip")
+        aux_p, aux_n = h.points_numpy(np.zeros((1, 3)), eye[:1], h.open_pose[None], "aux")
+        on_palm = h.aux.link == 0
+        palm_n = aux_n[0][on_palm].sum(0)
+        if np.linalg.norm(palm_n) < 1e-6:  # a hand without palm points (with normals): no power-grasp starts
+            mp = 0
+        palm_p, palm_n = aux_p[0][on_palm].mean(0) if mp else np.zeros(3), palm_n / max(np.linalg.norm(palm_n), 1e-12)
+        power = np.zeros((n, M), bool)
+        others = np.array([f != "thumb" for f in h.fingers])
         for o in range(len(self.assets)):  # one placement rule per object (its fingers with targets)
             rows = np.nonzero(obj == o)[0]
             tf = np.nonzero(count[o] > 0)[0]
@@ -260,6 +291,21 @@ class Adapter:
                 dst = np.concatenate([tgt, tgt - cfg.init_offset * tn], 1)[:, None]
                 Rg, tg = _kabsch(src, np.broadcast_to(dst, src.shape))
                 ln = np.broadcast_to(tn.mean(1)[:, None], (len(rows), M, 3))
+                nt = others[tf]
+                P, N = far_side(self.assets[o], tgt[:, nt].mean(1), tn[:, nt].mean(1)) if mp and nt.any() else (None, None)
+                # not where a finger's target is (a pinch across the object: the thumb's own target is there)
+                clear = np.linalg.norm(tgt - P[:, None], axis=-1).min(1) > PALM_CLEARANCE if P is not None else []
+                g = np.nonzero(clear)[0]
+                if len(g):
+                    kk = k[g, M - mp:]
+                    src = np.concatenate([ppads[kk][:, :, tf], ppads[kk][:, :, tf] + cfg.init_offset * ppad_n[kk][:, :, tf],
+                                          np.broadcast_to(palm_p, kk.shape + (1, 3)),
+                                          np.broadcast_to(palm_p + cfg.init_offset * palm_n, kk.shape + (1, 3))], 2)
+                    dst = np.concatenate([tgt[g], tgt[g] - cfg.init_offset * tn[g], P[g, None],
+                                          (P - cfg.init_offset * N)[g, None]], 1)[:, None]
+                    Rg, tg = Rg.copy(), tg.copy()
+                    Rg[g, M - mp:], tg[g, M - mp:] = _kabsch(src, np.broadcast_to(dst, src.shape))
+                    power[rows[g], M - mp:] = True
             elif len(tf) == 1:  # the pad against the target normal, a random roll about it
                 n0 = np.broadcast_to(tn[:, None, 0], (len(rows), M, 3))
                 Rg = quat_to_mat(axis_angle_quat(n0, roll[rows])) @ quat_to_mat(rotation_between(pad_n[k][:, :, tf[0]], -n0))
@@ -276,7 +322,7 @@ class Adapter:
             lift[rows] = np.where(norm > 1e-6, ln / np.maximum(norm, 1e-12), 0.0)
         cand_p = t + cfg.init_lift * lift
         cand_q = mat_to_quat(R)
-        qc = qpre[cand_k]  # (n, M, dof)
+        qc = np.where(power[..., None], qpalm[cand_k], qpre[cand_k])  # (n, M, dof)
         qc = np.clip(qc + rng.normal(0, cfg.joint_jitter, qc.shape), h.lower, h.upper)
         b = self._lowest_energy(obj, cand_p, cand_q, qc, hand_sel, obj_sel)
         r = np.arange(n)
@@ -562,6 +608,25 @@ def closing_levers(h, samples: int = 64, seed: int = 0, eps: float = 1e-4, safet
         if len(gs):
             lever[a] = safety * max(L[closing][:, g][moved[g, closing] > 0].sum() for g in gs)
     return np.maximum(lever, 1e-3)
+
+
+def far_side(asset, origin: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, where the ray from ``origin`` (a point on the surface, 1 cm out along ``normal``) along minus
+    ``normal`` leaves the object after entering it: (N, 3) points and outward face normals, NaN where it does
+    not pass through (fewer than two hits)."""
+    import trimesh
+
+    d = -normal / np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+    start = origin - 0.01 * d
+    P, N = np.full_like(start, np.nan), np.full_like(start, np.nan)
+    mesh = trimesh.Trimesh(asset.vertices, asset.faces, process=False)
+    loc, ray, tri = mesh.ray.intersects_location(start, d, multiple_hits=True)
+    for r in range(len(start)):
+        hit = np.nonzero(ray == r)[0]
+        if len(hit) >= 2:
+            second = hit[np.argsort((loc[hit] - start[r]) @ d[r])[1]]
+            P[r], N[r] = loc[second], mesh.face_normals[tri[second]]
+    return P, N
 
 
 def _kabsch(src: np.ndarray, dst: np.ndarray):

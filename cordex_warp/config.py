@@ -229,7 +229,11 @@ def build(cls, values: dict | None = None, sets: dict | None = None, labels: dic
                 cur[sub] = text
             kwargs[top] = check_field(cls, top, cur, label)
         else:
-            kwargs[top] = check_field(cls, top, _parse_text(cls, top, text, label), label)
+            value = check_field(cls, top, _parse_text(cls, top, text, label), label)
+            if top in (values or {}) and value != kwargs[top]:
+                opt = (labels or {}).get(top, f"--{top.replace('_', '-')}")
+                raise CordexError(f"{label}={text}", f"conflicts with {opt} {_plain(kwargs[top])}: give one of them")
+            kwargs[top] = value
     return cls(**kwargs)
 
 

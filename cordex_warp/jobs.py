@@ -583,7 +583,8 @@ def run_stage(ledger: Ledger, job: StageJob, executor=None, device=None, progres
     ``subset_ok``: shards recorded earlier that this job no longer has stay recorded (a folder that
     collects work of several calls); otherwise such a job is refused as one with other settings."""
     executor = executor or LocalExecutor()
-    redo_hint = redo_hint.replace("{stage}", job.name)
+    hint_for = redo_hint.replace
+    redo_hint = hint_for("{stage}", job.name)
     check_settings(ledger, job, redo_hint)
     records = ledger.shard_records(job.name)
     keys = {s.key for s in job.shards}
@@ -620,6 +621,7 @@ def run_stage(ledger: Ledger, job: StageJob, executor=None, device=None, progres
         clean_temp_files(folder)
     # the inputs as they are when the shards start (a file changed while a shard runs is not paired with its outputs)
     in_sha = {s.key: {rel: HASHES.sha(os.path.join(ledger.root, rel)) for rel in s.inputs} for s in pending}
+    _check_upstream(ledger, job.name, in_sha, hint_for)
     bar = (progress if progress and pending else lambda *a, **k: NoProgress())(
         job.name, int(sum(s.size for s in job.shards)), job.unit, int(sum(s.size for s in job.shards if s.key in summaries)))
     t_run, items = 0.0, 0
@@ -644,6 +646,7 @@ def run_stage(ledger: Ledger, job: StageJob, executor=None, device=None, progres
             t_run += res.get("seconds", 0.0)
             items += s.size
             bar.update(s.size)
+            raise_if_interrupted()  # a Ctrl-C that native code swallowed during the shard: its work is kept
     finally:
         bar.close()
     stage_rec["shards"] = ledger.shard_records(job.name)
@@ -659,6 +662,25 @@ def run_stage(ledger: Ledger, job: StageJob, executor=None, device=None, progres
         pass  # other stages' journals are still there
     return StageResult(job.name, {s.key: summaries.get(s.key, {}) for s in job.shards}, len(pending),
                        len(job.shards) - len(pending), redone, t_run, items, [s.key for s in pending])
+
+
+def _check_upstream(ledger: Ledger, name: str, in_sha: dict, hint_for):
+    """Refuse inputs that another stage of this root wrote and that have changed since (an edit behind the
+    run's back that kept the file's size and time passes that stage's own check, not this full hash)."""
+    wanted = {rel for shas in in_sha.values() for rel in shas}
+    if not wanted:
+        return
+    for stage in ledger.data["stages"]:
+        if stage == name:
+            continue
+        for rec in ledger.shard_records(stage).values():
+            for rel, out in ((rec or {}).get("outputs") or {}).items():
+                if rel not in wanted:
+                    continue
+                now = next(shas[rel] for shas in in_sha.values() if rel in shas)
+                if now is not None and now != out.get("sha256"):
+                    raise CordexError(os.path.join(ledger.root, rel), f"changed since stage '{stage}' wrote it (its SHA-256 "
+                                                                       f"differs); restore it, or {hint_for('{stage}', stage)}")
 
 
 def _inputs_unchanged(root: str, s: Shard, rec: dict) -> bool:
@@ -682,6 +704,27 @@ def stage_progress(ledger: Ledger, name: str) -> dict:
                                                             if k not in (rec.get("shards") or {})), 2),
             "settings_hash": (rec.get("settings_hash") or "")[:12], "cordex_version": rec.get("cordex_version"),
             "started": rec.get("started"), "finished": rec.get("finished")}
+
+
+_INTERRUPTED = [False]
+
+
+def _on_sigint(signum, frame):
+    _INTERRUPTED[0] = True
+    signal.default_int_handler(signum, frame)  # KeyboardInterrupt, as Python's own handler
+
+
+def catch_interrupts():
+    """Remember a Ctrl-C as well as raising it: a KeyboardInterrupt raised inside a native library's callback into
+    Python (rtree's, through ctypes) is printed and dropped there, and the job would run on; :func:`run_stage` then
+    stops after the shard it is in. Left alone where SIGINT is ignored (a background job of a shell)."""
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_sigint)
+
+
+def raise_if_interrupted():
+    if _INTERRUPTED[0]:
+        raise KeyboardInterrupt
 
 
 def ignore_sigpipe():  # pragma: no cover - CLI nicety

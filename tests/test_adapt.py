@@ -65,7 +65,9 @@ def _torch(ad):
 def test_energy_and_gradients_match_torch_reference(hands, drill, name, designated_weight, prior_scale, device):
     spray = generate_object("spray_bottle", 0, 1)
     # with a robust scale, the drill's every finger gets a target (the fingers not designated: the robust prior)
-    drill_contacts = from_regions(drill, fingers=hands[name].fingers if prior_scale else None)
+    # (and with a designated weight: it weighs the designated fingers against the others with targets)
+    every = bool(prior_scale) or designated_weight != 1
+    drill_contacts = from_regions(drill, fingers=hands[name].fingers if every else None)
     ad = Adapter(hands[name], [drill, spray], [drill_contacts, from_regions(spray)], device,
                  AdaptConfig(num_samples=256, seed=3, designated_weight=designated_weight, prior_scale=prior_scale,
                              weights={"fc": 300.0, "pre": 3000.0, "touch": 1000.0, "sqz": 30.0}, fc_palm=1.5, squeeze_contact=0.02))
@@ -85,7 +87,7 @@ def test_energy_and_gradients_match_torch_reference(hands, drill, name, designat
     assert (terms[:, TERMS.index("pen")] > 0).any() and (terms[:, TERMS.index("prior")] > 0).all()
     assert (terms[:, TERMS.index("fc")] > 0).all() and (terms[:, TERMS.index("pre")] > 0).any()
     touch = terms[:, TERMS.index("touch")] > 0  # the free fingers (on the drill, none when every finger has a target)
-    assert touch.all() if prior_scale is None else touch[obj == 1].all()
+    assert touch[obj == 1].all() if every else touch.all()
     sqz = terms[:, TERMS.index("sqz")]  # the squeeze balance: in [0, 1] wherever a finger within 2 cm pushes
     assert (sqz > 0).all() and (sqz <= 1).all()
     scale = np.abs(tt).max(0) + 1e-9
@@ -287,6 +289,39 @@ def test_contact_prior_alone_reaches_the_targets(hands, name, device):
     assert np.median(target) < 0.004
 
 
+def test_far_side_is_where_the_ray_through_the_object_leaves_it():
+    from cordex_warp.adapt import far_side
+
+    box = box_asset()  # 5 x 5 x 12 cm about the origin
+    origin = np.array([[-0.025, 0.0, 0.01], [0.01, 0.025, -0.03], [0.1, 0.1, 0.07]])
+    normal = np.array([[-2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # the last passes beside the box
+    P, N = far_side(box, origin, normal)
+    assert np.allclose(P[:2], [[0.025, 0.0, 0.01], [0.01, -0.025, -0.03]], atol=1e-9)
+    assert np.allclose(N[:2], [[1.0, 0, 0], [0, -1.0, 0]]) and np.isnan(P[2]).all() and np.isnan(N[2]).all()
+
+
+@pytest.mark.parametrize("name", ["inspire", "shadow"])
+def test_power_starts_put_the_palm_on_the_far_side_of_the_fingers_targets(hands, name, device):
+    """Index and middle on the box's -x face, the thumb on its +y face: the power-grasp starts put the palm's
+    centre on the +x face, facing it (the back of a handle whose front the fingers hold); the other starts do not."""
+    h = hands[name]
+    face = lambda p, n: {"position": np.array([p]), "normal": np.array([n]), "confidence": np.ones(1)}  # noqa: E731
+    cs = ContactSet("box", {"index": face([-0.025, 0.0, 0.02], [-1.0, 0, 0]), "middle": face([-0.025, 0.0, 0.0], [-1.0, 0, 0]),
+                            "thumb": face([0.0, 0.025, 0.01], [0, 1.0, 0])})
+    palm = h.aux.link == 0
+    x, facing = {}, {}
+    for frac in (0.0, 1.0):
+        ad = Adapter(h, [box_asset()], [cs], device, AdaptConfig(num_samples=256, init_palm=frac, seed=4))
+        obj, rp, rq, q, hs, osel = ad.initial_grasps(8)
+        p, n = h.points_numpy(rp, rq, q, "aux")
+        x[frac] = p[:, palm].mean(1)[:, 0]
+        facing[frac] = -n[:, palm].mean(1)[:, 0]  # the palm's normal along -x: towards the +x face from outside
+    # outside the +x face within 4 cm (a rigid fit of a pre-shape to targets 5 cm apart), facing it; the plain
+    # starts' palms face away from it
+    assert 0.025 < np.median(x[1.0]) < 0.065 and np.median(facing[1.0]) > 0.5, (x[1.0], facing[1.0])
+    assert np.median(facing[0.0]) < 0.0, facing[0.0]
+
+
 def test_robust_prior_lets_an_unreachable_layout_give_way_to_the_designated_finger(hands, drill, device):
     """The drill's index on the trigger, the other four fingers' targets 15 cm below it (out of reach
     together): with the quadratic prior the hand settles between the targets and the index ends far
@@ -299,7 +334,7 @@ def test_robust_prior_lets_an_unreachable_layout_give_way_to_the_designated_fing
     index = {}
     for scale in (None, 0.01):
         r = Adapter(h, [drill], [cs], device, AdaptConfig(num_samples=256, iterations=150, seed=1, oversample=1,
-                                                          prior_scale=scale)).run(4)
+                                                          prior_scale=scale, designated_weight=1.0)).run(4)
         index[scale] = np.median(r["target_distance"][:, h.fingers.index("index")])
     assert index[None] > 0.05 and index[0.01] < 0.3 * index[None]
 

@@ -113,6 +113,11 @@ def _copy(reference, tmp_path):
     return run
 
 
+def _recorded_mtime(run, stage, rel) -> int:
+    shards = json.load(open(run / "run.json"))["stages"][stage]["shards"]
+    return next(r["outputs"][rel]["mtime_ns"] for r in shards.values() if rel in r["outputs"])
+
+
 def _refused(run, device, *needles, extra=()):
     before = artefacts(run)
     r = cordex("run", "--out", run, *ARGS, *extra, "--device", device, check=False)
@@ -143,6 +148,9 @@ def test_bad_run_directories_are_refused_with_what_to_do(reference, tmp_path, de
     data = open(g, "rb").read()
     open(g, "wb").write(data[:-1] + bytes([data[-1] ^ 1]))
     _refused(run, device, str(g), "changed since stage 'adapt' wrote it", "--from")
+    # the same edit with the file's size and time kept: its own stage trusts those, the stage reading it hashes it
+    os.utime(g, ns=(os.stat(g).st_atime_ns, _recorded_mtime(run, "adapt", "grasps/inspire/hammer_s0_0000.npz")))
+    _refused(run, device, str(g), "changed since stage 'adapt' wrote it", "--from adapt")
     open(g, "wb").write(data)
     # an object file changed after it was registered
     o = run / "objects" / "drill" / "drill_s0_0000.usda"
@@ -307,3 +315,40 @@ def test_a_run_without_scenes_writes_none_and_needs_no_viewer(tmp_path, device):
     s = json.loads(cordex("run", "--out", run, *args, "--no-render", "--device", device, "--json").stdout)
     assert {k for k, v in s["stages"].items() if v["ran"]} == {"scenes"}
     assert (run / "scenes" / "inspire").is_dir() and "view" in s["adapt"][0]
+
+
+def test_a_ctrl_c_that_native_code_swallows_still_stops_the_job_after_its_shard(tmp_path):
+    """A KeyboardInterrupt raised inside a ctypes callback (rtree's, in trimesh's queries) is printed and dropped
+    there; the job stops at the end of that shard, with the shard's work recorded, instead of running on."""
+    import ctypes
+
+    from cordex_warp import jobs
+    from cordex_warp.jobs import Ledger, Shard, StageJob, run_stage
+
+    calls = []
+
+    @ctypes.CFUNCTYPE(None)
+    def native_callback():
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # the handler runs here, inside the callback
+
+    def fn(ctx, shard, settings):
+        calls.append(shard.key)
+        if shard.key == "s0":
+            native_callback()  # through ctypes' trampoline: the KeyboardInterrupt stays inside
+        open(ctx.path(shard.outputs[0]), "w").write(shard.key)
+        return {}
+
+    job = StageJob(name="t", settings={}, fn=fn,
+                   shards=tuple(Shard(key=f"s{i}", args={"i": i}, outputs=(f"o{i}.txt",)) for i in range(3)))
+    led = Ledger.read(str(tmp_path), "m.json", "test", 1, "test")
+    old = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        jobs.catch_interrupts()
+        with pytest.raises(KeyboardInterrupt), led.lock():
+            run_stage(led, job)
+    finally:
+        signal.signal(signal.SIGINT, old)
+        jobs._INTERRUPTED[0] = False
+    assert calls == ["s0"] and list(led.shard_records("t")) == ["s0"]
