@@ -39,15 +39,28 @@ class _Group(click.Group):
     """Turns CordexError and click's usage errors into one ``error:`` line and exit status 2."""
 
     def invoke(self, ctx):
+        args = [*getattr(ctx, "_protected_args", ()), *ctx.args]  # the command line, to name the command that failed
         try:
             return super().invoke(ctx)
         except CordexError as e:
             click.echo(f"error: {e}", err=True)
             ctx.exit(2)
+        except OSError as e:  # a write that failed after the up-front checks: disk full, read-only, no permission
+            click.echo(f"error: {_os_error_line(e, _command_of(self, ctx, args))}", err=True)
+            ctx.exit(2)
+        except Exception as e:
+            line = _usd_write_error_line(e, _command_of(self, ctx, args))
+            if line is None:  # a programming error: keep its traceback
+                raise
+            click.echo(f"error: {line}", err=True)
+            ctx.exit(2)
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         if standalone_mode:
             _native_stdout_to_stderr()
+            from .jobs import catch_interrupts
+
+            catch_interrupts()
         try:
             rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except click.exceptions.UsageError as e:
@@ -63,6 +76,55 @@ class _Group(click.Group):
         if not standalone_mode:
             return rv
         sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _command_of(group, ctx, args) -> str:
+    """``cordex objects import``: the (sub)command named by the leading words of ``args``."""
+    words, cmd = [ctx.command_path], group
+    for a in args:
+        sub = cmd.get_command(ctx, a) if isinstance(cmd, click.Group) else None
+        if sub is None:
+            break
+        words.append(a)
+        cmd = sub
+    return " ".join(words)
+
+
+def _output_of(path) -> str:
+    """The output a temporary file of the atomic writers (``.NAME.tmpPID[.EXT]`` beside it) stands for."""
+    import re
+
+    path = os.fsdecode(path)
+    m = re.fullmatch(r"\.(.+)\.tmp\d+(\.[A-Za-z0-9]+)?", os.path.basename(path))
+    if not m:
+        return path
+    name = m.group(1) if os.path.splitext(m.group(1))[1] or not m.group(2) else m.group(1) + m.group(2)
+    return os.path.join(os.path.dirname(path), name)
+
+
+def _os_error_line(e: OSError, command: str) -> str:
+    """``FILE: what is wrong`` of an OSError (the command where it names no file)."""
+    subject = _output_of(e.filename) if e.filename is not None else command
+    return f"{subject}: {_one_line(e.strerror or e)}"
+
+
+# what the USD library (pxr.Tf.ErrorException) says when a file cannot be written
+_USD_IO_WORDS = ("No space left on device", "Disk quota exceeded", "Read-only file system", "Permission denied",
+                 "File too large", "Input/output error")
+
+
+def _usd_write_error_line(e: Exception, command: str) -> str | None:
+    """``FILE: what is wrong`` of the USD library's error for a file it could not write, else None."""
+    if type(e).__name__ != "ErrorException" or not type(e).__module__.startswith("pxr"):
+        return None
+    import re
+
+    text = str(e)
+    why = next((w for w in _USD_IO_WORDS if w in text), None)
+    if why is None:
+        return None
+    m = re.search(r"(?:Could not close|Could not open|Unable to open|Failed to open|Failed to save layer) '?(/[^'\s]+)", text)
+    return f"{_output_of(m.group(1)) if m else command}: {why}"
 
 
 def _native_stdout_to_stderr():
@@ -757,10 +819,12 @@ def export_usd_cmd(hand, object_usd, grasps, index, all_, contacts, clamp, no_ca
         raise CordexError(grasps, f"grasps are for hand '{meta.get('hand')}', not '{h.name}'")
     if arr["q"].shape[1] != h.dof:
         raise CordexError(grasps, f"grasps have {arr['q'].shape[1]} joints, hand '{h.name}' has {h.dof}")
+    if len(gs) == 0:
+        raise CordexError(grasps, "holds no grasps")
     ids = gs.object_ids
-    if asset.name not in ids:
+    mine = gs.of_object(asset.name) if asset.name in ids else []
+    if len(mine) == 0:
         raise CordexError(grasps, f"holds no grasps of object '{asset.name}' (objects: {', '.join(ids)})")
-    mine = gs.of_object(asset.name)
     if all_:
         picks = mine
     else:
@@ -978,6 +1042,9 @@ def predict_cmd(checkpoint, observation, object_path, pose, camera, width, heigh
         raise CordexError("predict", "give --observation OBS.npz, or --object OBJ to render one")
     check_output(out, "file", (".npz",), inputs=tuple(p for p in (checkpoint, observation, object_path) if p))
     if save_observation:
+        if os.path.realpath(save_observation) == os.path.realpath(out):
+            raise CordexError(f"--save-observation {save_observation}", f"is also --out {out}; write the observation and "
+                                                                        f"the grasps to different files")
         check_output(save_observation, "file", (".npz",), inputs=(out,))
     predictor = Predictor(checkpoint, device=device, hand=hand)
     if observation is not None:

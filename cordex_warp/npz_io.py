@@ -48,6 +48,12 @@ def npz_bytes(compressed: bool = False, **arrays) -> bytes:
     return buf.getvalue()
 
 
+def _named(e: OSError, path: str):
+    """Make ``e`` name ``path`` where it names no file (a failed write: disk full), for the CLI's error line."""
+    if e.filename is None:
+        e.filename = os.fspath(path)
+
+
 def atomic_savez(path: str, compressed: bool = False, **arrays):
     """Write ``arrays`` to ``path`` (.npz) so that readers see the whole file or nothing; deterministic bytes."""
     tmp = _tmp_beside(path)
@@ -55,6 +61,9 @@ def atomic_savez(path: str, compressed: bool = False, **arrays):
         with open(tmp, "wb") as f:
             write_npz(f, arrays, compressed)
         os.replace(tmp, path)
+    except OSError as e:
+        _named(e, path)
+        raise
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
@@ -66,6 +75,9 @@ def write_bytes_atomic(path: str, data: bytes):
         with open(tmp, "wb") as f:
             f.write(data)
         os.replace(tmp, path)
+    except OSError as e:
+        _named(e, path)
+        raise
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)

@@ -477,6 +477,10 @@ class MixedVerifier:
         if self.grasp_object.min() < 0 or self.grasp_object.max() >= len(self.objects):
             raise CordexError("verify", f"grasp objects must index the {len(self.objects)} objects")
         for p, a in self.objects:
+            missing = [f for f in a.designated_fingers if f not in hand.fingers]
+            if missing:  # the functional check would not test them
+                raise CordexError(p, f"designated finger(s) {', '.join(missing)} not fingers of hand '{hand.name}' "
+                                     f"({', '.join(hand.fingers)}): the functional check cannot be made")
             if a.mass <= 0:
                 raise CordexError(p, "object has no mass")
         cpu = cfg.backend == "mujoco_cpu"

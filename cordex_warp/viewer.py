@@ -527,6 +527,8 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
         from .grasps import GraspSet
 
         gs = GraspSet.load(grasps)
+        if len(gs) == 0:
+            raise CordexError(grasps, "holds no grasps")
         arr = gs.arrays
         h = load_hand(hand or gs.hand)
         if h.dof != arr["q"].shape[1]:

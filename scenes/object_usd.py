@@ -102,7 +102,11 @@ def read_object_usd(path: str, validate: bool = True) -> ObjectAsset:
     if np.any(counts != 3):
         raise CordexError(f"{path}:{vis_prim.GetPath()}", "only triangle meshes are supported")
     vertices = np.asarray(pts, np.float64)
-    faces = np.asarray(idx, np.int64).reshape(-1, 3)
+    idx = np.asarray(idx, np.int64)
+    if len(idx) != 3 * len(counts):
+        raise CordexError(f"{path}:{vis_prim.GetPath()}", f"faceVertexIndices has {len(idx)} entries, but faceVertexCounts "
+                                                          f"needs {3 * len(counts)} ({len(counts)} triangles)")
+    faces = idx.reshape(-1, 3)
     colors = UsdGeom.PrimvarsAPI(vis_prim).GetPrimvar("displayColor")
     cvals = np.asarray(colors.Get(), np.float64) if colors and colors.HasValue() else np.full((1, 3), 0.6)
     face_colors = cvals if len(cvals) == len(faces) else np.repeat(cvals[:1], len(faces), 0)

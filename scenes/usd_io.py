@@ -57,7 +57,12 @@ def new_stage_at(path: str):
     resolve while authoring; finish it with :func:`commit_stage`."""
     _, _, Usd, _, _, _ = _pxr()
     tmp = _temp_usd_path(path)
-    return _units(Usd.Stage.CreateNew(tmp)), tmp
+    try:
+        return _units(Usd.Stage.CreateNew(tmp)), tmp
+    except BaseException:  # the new layer could not be written (disk full): leave no temporary file
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def commit_stage(stage, tmp: str, path: str):

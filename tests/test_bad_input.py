@@ -198,6 +198,7 @@ def inputs(tmp_path_factory) -> dict:
     _save_npz(f("dtype_int.npz"), meta, dict(arrays, q=arrays["q"].astype(np.int64)))
     _save_npz(f("dtype_oi.npz"), meta, dict(arrays, object_index=arrays["object_index"].astype(np.float64)))
     _save_npz(f("oi_range.npz"), meta, dict(arrays, object_index=np.full_like(arrays["object_index"], 5)))
+    _save_npz(f("g_zero.npz"), meta, {k: v[:0] for k, v in arrays.items()})  # a grasp set of no grasps
     mo = dict(meta, objects=[dict(o, path="nowhere/drill_s0_0000.usda") for o in meta["objects"]])
     _save_npz(f("obj_missing.npz"), mo, arrays)
     _save_npz(f("g_other.npz"), meta, dict(arrays, root_pos=arrays["root_pos"] + 0.001))  # valid, but not the verified set
@@ -228,6 +229,15 @@ def inputs(tmp_path_factory) -> dict:
     os.makedirs(d / "lone")
     shutil.copy(p["scene"], d / "lone" / "s.usda")  # a scene without the assets it references
     p["lone_scene"] = str(d / "lone" / "s.usda")
+    for name, old_, new_ in [("obj_badfinger.usda", 'cordex:designatedFingers = ["index"]', 'cordex:designatedFingers = ["pinky"]'),
+                             ("obj_nofinger.usda", 'cordex:designatedFingers = ["index"]', "cordex:designatedFingers = []"),
+                             ("obj_evilname.usda", 'cordex:name = "drill_s0_0000"', 'cordex:name = "../../evil"'),
+                             ("obj_dotname.usda", 'cordex:name = "drill_s0_0000"', 'cordex:name = ".hidden"'),
+                             ("obj_idx_extra.usda", "int[] faceVertexIndices = [", "int[] faceVertexIndices = [0, "),
+                             ("obj_idx_extra3.usda", "int[] faceVertexIndices = [", "int[] faceVertexIndices = [0, 1, 2, ")]:
+        assert old_ in txt, old_
+        with open(f(name), "w") as fh:
+            fh.write(txt.replace(old_, new_, 1))
 
     # bad contacts ------------------------------------------------------------------------------------
     cj = json.load(open(p["c"]))
@@ -418,6 +428,7 @@ CASES = [
     case("transfer-demo-truncated", ["transfer", "--demo", "{demo_trunc}", "--object", "{obj}", "--out", "t"], "frames.npz"),
     case("transfer-object-missing", ["transfer", "--demo", "{demo}", "--object", "missing.usda", "--out", "t"], "missing.usda"),
     case("transfer-object-truncated", [*TRANSFER, "--object", "{trunc_usda}", "--out", "t"], "{trunc_usda}"),
+    case("transfer-object-name-traversal", [*TRANSFER, "--object", "{obj_evilname_usda}", "--out", "t"], "{obj_evilname_usda}"),
     case("transfer-views-tiny", [*TRANSFER, "--views", "2", "--out", "t"], "--views"),
     case("transfer-k-zero", [*TRANSFER, "--k", "0", "--out", "t"], "--k"),
     case("transfer-eps-zero", [*TRANSFER, "--eps", "0", "--out", "t"], "--eps"),
@@ -504,6 +515,14 @@ CASES = [
     case("show-json", ["objects", "show", "{c}"], "{c}"),
     case("show-npz", ["objects", "show", "{g}"], "{g}"),
     case("show-folder", ["objects", "show", "{objs}"], "{objs}"),
+    case("show-designated-finger-unknown", ["objects", "show", "{obj_badfinger_usda}"],
+         "{obj_badfinger_usda}:/drill_s0_0000: designated finger 'pinky'"),
+    case("show-designated-fingers-empty", ["objects", "show", "{obj_nofinger_usda}"],
+         "{obj_nofinger_usda}:/drill_s0_0000: no designated fingers"),
+    case("show-name-traversal", ["objects", "show", "{obj_evilname_usda}"], "{obj_evilname_usda}:/drill_s0_0000: object name '../../evil'"),
+    case("show-name-leading-dot", ["objects", "show", "{obj_dotname_usda}"], "{obj_dotname_usda}:/drill_s0_0000: object name '.hidden'"),
+    case("show-face-indices-not-triangles", ["objects", "show", "{obj_idx_extra_usda}"], "{obj_idx_extra_usda}:/drill_s0_0000/visual"),
+    case("show-face-indices-count-mismatch", ["objects", "show", "{obj_idx_extra3_usda}"], "{obj_idx_extra3_usda}:/drill_s0_0000/visual"),
     # --- objects import ---------------------------------------------------------------------------
     case("import-missing", ["objects", "import", "missing.obj", "--category", "drill", FUNC, GOOD_REGION, "--out", "o.usda"],
          "missing.obj"),
@@ -535,6 +554,10 @@ CASES = [
     case("import-region-duplicate-name", [*IMPORT, FUNC, "a=plane:0,0,1,0", FUNC, "a=plane:0,0,-1,0", "--out", "o.usda"], "a="),
     case("import-region-overlap", [*IMPORT, FUNC, "a=plane:0,0,1,0", "--avoid", "b=plane:0,0,1,-1", "--out", "o.usda"], "b="),
     case("import-unknown-finger", [*IMPORT, FUNC, GOOD_REGION, "--fingers", "index,claw", "--out", "o.usda"], "claw"),
+    case("import-name-traversal", [*IMPORT, FUNC, GOOD_REGION, "--name", "../../evil", "--out", "o.usda"], "--name ../../evil"),
+    case("import-name-leading-dot", [*IMPORT, FUNC, GOOD_REGION, "--name", ".hidden", "--out", "o.usda"], "--name .hidden"),
+    case("import-name-slash", [*IMPORT, FUNC, GOOD_REGION, "--name", "a/b", "--out", "o.usda"], "--name a/b"),
+    case("import-name-empty", [*IMPORT, FUNC, GOOD_REGION, "--name", "", "--out", "o.usda"], "--name"),
     case("import-units-furlong", [*IMPORT, FUNC, GOOD_REGION, "--units", "furlong", "--out", "o.usda"], "furlong"),
     case("import-units-wrong-scale", [*IMPORT, FUNC, GOOD_REGION, "--units", "mm", "--out", "o.usda"], "{drill_stl}"),
     case("import-collision-unknown", [*IMPORT[:-2], FUNC, GOOD_REGION, "--collision", "vhacd", "--out", "o.usda"], "--collision"),
@@ -552,6 +575,8 @@ CASES = [
     case("contacts-truncated-object", ["contacts", "from-regions", "{trunc_usda}", "--out", "c.json"], "{trunc_usda}"),
     case("contacts-object-is-json", ["contacts", "from-regions", "{c}", "--out", "c.json"], "{c}"),
     case("contacts-object-is-hand", ["contacts", "from-regions", "{hand_usd}", "--out", "c.json"], "{hand_usd}"),
+    case("contacts-object-designated-finger-unknown", ["contacts", "from-regions", "{obj_badfinger_usda}", "--out", "c.json"],
+         "{obj_badfinger_usda}"),
     case("contacts-k-zero", ["contacts", "from-regions", "{obj}", "--k", "0", "--out", "c.json"], "--k"),
     case("contacts-k-huge", ["contacts", "from-regions", "{obj}", "--k", "100000", "--out", "c.json"], "--k"),
     case("contacts-seed-negative", ["contacts", "from-regions", "{obj}", "--seed", "-1", "--out", "c.json"], "--seed"),
@@ -578,6 +603,8 @@ CASES = [
                                     "--out", "g.npz"], "{trunc_usda}"),
     case("adapt-object-is-json", ["adapt", "--hand", "inspire", "--object", "{c}", "--contacts", "{c}", *FAST_ADAPT,
                                   "--out", "g.npz"], "{c}"),
+    case("adapt-object-designated-fingers-empty", ["adapt", "--hand", "inspire", "--object", "{obj_nofinger_usda}", "--contacts",
+                                                   "{c}", *FAST_ADAPT, "--out", "g.npz"], "{obj_nofinger_usda}"),
     case("adapt-object-of-other-contacts", ["adapt", "--hand", "inspire", "--object", "{obj2}", "--contacts", "{c}", *FAST_ADAPT,
                                             "--out", "g.npz"], "{c}"),
     case("adapt-contacts-missing", ["adapt", "--hand", "inspire", "--object", "{obj}", "--contacts", "missing.json", *FAST_ADAPT,
@@ -621,6 +648,8 @@ CASES = [
     case("adapt-set-segments-unknown", [*ADAPT, "--set", "adapt.contact_segments=palm", "--out", "g.npz"], "contact_segments"),
     case("adapt-set-init-close-reversed", [*ADAPT, "--set", "adapt.init_close=0.9,0.1", "--out", "g.npz"], "init_close"),
     case("adapt-set-init-close-words", [*ADAPT, "--set", "adapt.init_close=a,b", "--out", "g.npz"], "init_close"),
+    case("adapt-option-and-set-conflict", [*ADAPT, "--iterations", "41", "--set", "adapt.iterations=40", "--out", "g.npz"],
+         "conflicts with --iterations 41"),
     case("adapt-device-unknown", [*ADAPT, "--device", "tpu", "--out", "g.npz"], "tpu"),
     case("adapt-device-missing-gpu", [*ADAPT, "--device", "cuda:7", "--out", "g.npz"], "cuda:7"),
     case("adapt-out-wrong-ext", [*ADAPT, "--out", "g.txt"], "g.txt"),
@@ -701,6 +730,8 @@ CASES = [
     case("render-object-truncated", ["render", "--object", "{trunc_usda}", "--out", "d", "--device", "cpu"], "{trunc_usda}"),
     case("render-object-is-json", ["render", "--object", "{c}", "--out", "d", "--device", "cpu"], "{c}"),
     case("render-object-is-hand", ["render", "--object", "{hand_usd}", "--out", "d", "--device", "cpu"], "{hand_usd}"),
+    case("render-object-name-traversal", ["render", "--object", "{obj_evilname_usda}", *RENDER[3:], "--out", "d"],
+         "{obj_evilname_usda}"),
     case("render-object-empty-folder", ["render", "--object", "e", "--out", "d"], "e", mkdir("e")),
     case("render-object-twice", [*RENDER, "--object", "{obj}", "--out", "d"], "--object"),
     case("render-views-zero", [*RENDER, "--views", "0", "--out", "d"], "--views"),
@@ -737,6 +768,8 @@ CASES = [
     case("export-object-truncated", [*EXPORT[:-1], "{trunc_usda}", "--grasps", "{g}", "--out", "s.usda"], "{trunc_usda}"),
     case("export-object-not-in-grasps", [*EXPORT[:-1], "{obj2}", "--grasps", "{g}", "--out", "s.usda"], "{g}"),
     case("export-grasps-missing", [*EXPORT, "--grasps", "missing.npz", "--out", "s.usda"], "missing.npz"),
+    case("export-grasps-no-rows", [*EXPORT, "--grasps", "{g_zero_npz}", "--out", "s.usda"], "{g_zero_npz}: holds no grasps"),
+    case("export-all-grasps-no-rows", [*EXPORT, "--grasps", "{g_zero_npz}", "--all", "--out", "sd"], "{g_zero_npz}: holds no grasps"),
     *[case(f"export-grasps-{n}", [*EXPORT, "--grasps", "{%s}" % key, "--out", "s.usda"], "{%s}" % key)
       for n, key in [("text", "text_npz"), ("truncated", "trunc_npz"), ("nan-root-pos", "nan_root_npz"),
                      ("wrong-joint-count", "joints7_npz"), ("wrong-joint-count-for-hand", "joints7_meta_npz"),
@@ -760,6 +793,8 @@ CASES = [
     case("view-truncated-usd", ["view", "{trunc_usda}", "--html", "p.html"], "{trunc_usda}"),
     case("view-text-npz", ["view", "{text_npz}", "--html", "p.html"], "{text_npz}"),
     case("view-empty-npz", ["view", "{empty_npz}", "--html", "p.html"], "{empty_npz}"),
+    case("view-grasps-no-rows", ["view", "{g_zero_npz}", "--html", "p.html"], "{g_zero_npz}: holds no grasps"),
+    case("view-object-grasps-no-rows", ["view", "{obj}", "--grasps", "{g_zero_npz}", "--html", "p.html"], "{g_zero_npz}: holds no grasps"),
     case("view-json-target", ["view", "{c}", "--html", "p.html"], "{c}"),
     case("view-nan-grasps", ["view", "{nan_root_npz}", "--html", "p.html"], "{nan_root_npz}"),
     case("view-zero-quat-grasps", ["view", "{zero_quat_npz}", "--html", "p.html"], "{zero_quat_npz}"),
@@ -782,6 +817,11 @@ CASES = [
     case("view-html-parent-is-file", ["view", "{obj}", "--html", "f/p.html"], "f/p.html", touch("f")),
     case("view-port-huge", ["view", "{obj}", "--port", "70000"], "--port"),
     case("view-port-zero", ["view", "{obj}", "--port", "0"], "--port"),
+    # --- predict --------------------------------------------------------------------------------------------
+    case("predict-save-observation-is-out", ["predict", "--checkpoint", "none.pt", "--object", "{obj}", "--out", "same.npz",
+                                             "--save-observation", "same.npz"], "--save-observation same.npz: is also --out same.npz"),
+    case("predict-save-observation-is-out-other-spelling", ["predict", "--checkpoint", "none.pt", "--object", "{obj}", "--out",
+                                                            "same.npz", "--save-observation", "./same.npz"], "is also --out same.npz"),
     # --- run ------------------------------------------------------------------------------------------------
     case("run-count-negative", ["run", "--out", "o", *CHEAP_RUN, "--count", "-1"], "--count"),
     case("run-grasps-negative", ["run", "--out", "o", *CHEAP_RUN, "--grasps", "-1"], "--grasps"),
@@ -949,3 +989,110 @@ def test_bad_input(inputs, cordex_runner, tmp_path, argv, needle, setup, lock):
     if any(files["work"].values()) or any(files["inputs"].values()):
         problems.append("files left behind or changed")
     assert not problems, "; ".join(problems) + report
+
+
+# ----------------------------------------------------------------------------------- failed writes
+# A write that fails after the up-front checks (disk full, a file size limit, a read-only or
+# protected place) is bad input too: one error: line naming the file (or the command), exit 2, and
+# no partial output or temporary file left. The file size limit (RLIMIT_FSIZE, SIGXFSZ ignored)
+# makes every write past WRITE_LIMIT bytes fail with EFBIG "File too large", in Python's writers
+# and in the USD library's alike.
+WRITE_LIMIT = 8192
+
+
+def _limit_file_size():
+    import resource
+
+    resource.setrlimit(resource.RLIMIT_FSIZE, (WRITE_LIMIT, WRITE_LIMIT))
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # stays ignored across exec: the write fails instead
+
+
+@pytest.mark.parametrize("argv,needle", [
+    pytest.param(["hands", "export", "shadow", "--format", "usd", "--out", "h.usda"], "h.usda: File too large", id="usd"),
+    pytest.param(["hands", "export", "shadow", "--format", "urdf", "--out", "h.urdf"], "h.urdf: File too large", id="text"),
+    pytest.param([*EXPORT, "--grasps", "{g}", "--out", "s.usda"], "inspire.usda: File too large", id="export-usd"),
+    pytest.param(["verify", "{g}", "--out", "r.npz", *FAST_VERIFY, "--record", "0"], "File too large", id="verify"),
+])
+def test_write_failure_file_too_large(inputs, tmp_path, argv, needle):
+    argv = [_fmt(a, inputs) for a in argv]
+    before = _snapshot(inputs["IN"])
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
+    r = subprocess.run([sys.executable, "-m", "cordex_warp.cli", *argv], cwd=tmp_path, capture_output=True, text=True, env=env,
+                       preexec_fn=_limit_file_size, timeout=300)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], r.stderr[-3000:]
+    assert os.listdir(tmp_path) == [] and _snapshot(inputs["IN"]) == before  # no partial output, no temporary file
+
+
+@pytest.mark.parametrize("argv,target,kept", [
+    pytest.param(["verify", "{g}", "--out", "r.npz", *FAST_VERIFY, "--record", "0", "--json"], "r.npz",
+                 ["r.npz.parts", "r.recordings"], id="verify-results"),
+    pytest.param(["contacts", "from-regions", "{obj}", "--out", "c.json"], "c.json", [], id="contacts-json"),
+])
+def test_write_failure_disk_full(inputs, tmp_path, monkeypatch, capsys, argv, target, kept):
+    """The disk fills up while the output itself is written (its temporary file, after the stage's work).
+    A resumable job keeps its finished work (``kept``: the batches and recordings) for a rerun, which then
+    only merges them."""
+    import builtins
+    import errno
+
+    from cordex_warp import cli, npz_io
+
+    class _Full:
+        def __init__(self, f):
+            self._f = f
+
+        def write(self, data):
+            self._f.write(bytes(data)[:16])
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        def __getattr__(self, name):
+            return getattr(self._f, name)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self._f.close()
+
+    def full_open(path, mode="r", *a, **k):
+        f = builtins.open(path, mode, *a, **k)
+        return _Full(f) if os.path.basename(path).startswith(f".{target}.tmp") else f
+
+    monkeypatch.setattr(npz_io, "open", full_open, raising=False)
+    monkeypatch.chdir(tmp_path)
+    rc = cli.main.main([_fmt(a, inputs) for a in argv], standalone_mode=False)
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: "), err
+    assert lines[0].endswith(f"{target}: No space left on device"), err
+    assert sorted(os.listdir(tmp_path)) == kept  # no output, partial or whole
+    assert not [n for _, _, files in os.walk(tmp_path) for n in files if npz_io.is_temp_name(n)]  # no temporary file
+    if kept:  # the rerun, with space again, finishes from the kept work
+        monkeypatch.delattr(npz_io, "open")
+        assert cli.main.main([_fmt(a, inputs) for a in argv], standalone_mode=False) in (0, None), capsys.readouterr().err
+        assert sorted(os.listdir(tmp_path)) == sorted([target, *(k for k in kept if not k.endswith(".parts"))])
+
+
+def test_write_failure_new_usd_stage(inputs, tmp_path, monkeypatch, capsys):
+    """The disk is full when a scene's stage is created on disk (its temporary file exists, but the layer
+    cannot be written): the temporary file goes again, and the error names the scene."""
+    import errno
+
+    from pxr import Usd
+
+    from cordex_warp import cli
+
+    def create_new(path):
+        with open(path, "w") as fh:
+            fh.write("#usda 1.0\n")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path)
+
+    monkeypatch.setattr(Usd.Stage, "CreateNew", staticmethod(create_new))
+    monkeypatch.chdir(tmp_path)
+    argv = ["export-usd", "--hand", inputs["hand_usd"], "--object", inputs["obj"], "--grasps", inputs["g"], "--out", "s.usda"]
+    rc = cli.main.main(argv, standalone_mode=False)
+    err = capsys.readouterr().err
+    assert rc == 2 and [ln for ln in err.splitlines() if ln.strip()] == [f"error: {tmp_path / 's.usda'}: No space left on device"], err
+    assert os.listdir(tmp_path) == []

@@ -921,3 +921,19 @@ def test_toward_object_closes_each_joint_the_way_that_brings_the_hand_onto_the_o
         VerifyConfig(closing="toward_object", open_clearance=0.0005)
     with pytest.raises(CordexError, match="second_opinion"):
         VerifyConfig(backend="mujoco_cpu", second_opinion=True)
+
+
+def test_an_object_whose_designated_finger_the_hand_lacks_is_refused(hands, bar):
+    """A three-finger hand and a bar to be held by thumb and ring: the functional check could not test the ring,
+    so the batch is refused naming the object file and the finger, before any model is built."""
+    import copy
+
+    from cordex_warp.verify import MixedVerifier
+
+    h = copy.copy(hands["inspire"])
+    h.fingers = ("thumb", "index", "middle")
+    a, p = bar
+    ring = copy.copy(a)
+    ring.designated_fingers = ("thumb", "ring")
+    with pytest.raises(CordexError, match=r"bar\.usda.*ring.*not fingers of hand 'inspire'"):
+        MixedVerifier(h, "unused.usda", [(p, ring)], [0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import zlib
 from dataclasses import dataclass, field
 
@@ -12,6 +13,35 @@ from .categories import ALIASES, CATEGORIES, Params
 from .parts import part_mesh, union
 
 GENERATOR_VERSION = 1
+
+_NAME_RE = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
+NAME_RULE = "use letters, digits, '_', '-' and '.' (not first); no '/'"
+
+
+def name_problem(name) -> str | None:
+    """Why ``name`` cannot be an object name (it is used as a file id inside output folders), or None."""
+    if not isinstance(name, str) or not name:
+        return "object name is empty"
+    if not _NAME_RE.fullmatch(name):
+        return f"object name {name!r} is not a valid id: {NAME_RULE}"
+    return None
+
+
+def check_object_name(name, subject: str) -> str:
+    """``name`` if it is a valid object name, else a CordexError naming ``subject``."""
+    problem = name_problem(name)
+    if problem:
+        raise CordexError(subject, problem)
+    return name
+
+
+def file_object_name(path: str) -> str:
+    """A valid object name from a file name: other characters become '_', no leading '.'."""
+    import os
+
+    stem = os.path.splitext(os.path.basename(path))[0]
+    out = re.sub(r"[^A-Za-z0-9_.-]", "_", stem).lstrip(".")
+    return out or "object"
 
 
 @dataclass
@@ -64,7 +94,10 @@ class ObjectAsset:
 
     def validate(self, where: str | None = None) -> "ObjectAsset":
         """Raise CordexError unless the asset is a usable, watertight, labelled object."""
+        from ..hands.model import FINGERS
+
         where = where or f"object '{self.name}'"
+        check_object_name(self.name, where)
         v, f = np.asarray(self.vertices), np.asarray(self.faces)
         if v.ndim != 2 or v.shape[1] != 3 or len(v) < 4:
             raise CordexError(where, "needs at least 4 vertices of 3 coordinates")
@@ -93,6 +126,11 @@ class ObjectAsset:
                 raise CordexError(where, f"region '{name}' has no faces")
             if idx.min() < 0 or idx.max() >= len(f):
                 raise CordexError(where, f"region '{name}' has face indices out of range")
+        if not self.designated_fingers:
+            raise CordexError(where, f"no designated fingers (need one or more of {', '.join(FINGERS)})")
+        for fg in self.designated_fingers:
+            if fg not in FINGERS:
+                raise CordexError(where, f"designated finger {str(fg)!r} is not a finger name (fingers: {', '.join(FINGERS)})")
         if not self.collision:
             raise CordexError(where, "no collision geometry")
         if not (np.isfinite(self.mass) and self.mass > 0):

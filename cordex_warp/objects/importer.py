@@ -36,7 +36,7 @@ import os
 import numpy as np
 
 from ..errors import CordexError
-from .asset import ObjectAsset, resolve_category
+from .asset import ObjectAsset, check_object_name, file_object_name, resolve_category
 from .categories import CATEGORIES
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
@@ -231,6 +231,8 @@ def import_mesh(path: str, category: str, functional: list[str], avoid: list[str
         raise CordexError(f"--units {units}", f"choose one of {', '.join(UNITS)} or auto")
     if not functional:
         raise CordexError(path, "need at least one --functional region")
+    name = file_object_name(path) if name is None else check_object_name(name, f"--name {name}")
+    designated = _fingers(fingers) if fingers else cat.designated_fingers
     mesh, groups = _load(path)
     v = np.asarray(mesh.vertices, np.float64)
     if not np.all(np.isfinite(v)):
@@ -294,9 +296,8 @@ def import_mesh(path: str, category: str, functional: list[str], avoid: list[str
             face_colors[idx] = FUNCTIONAL_COLOR if rn.startswith("functional") else AVOID_COLOR
     pieces = _decompose(verts, faces, collision, threshold)
     asset = ObjectAsset(
-        name=name or os.path.splitext(os.path.basename(path))[0], category=category, vertices=verts, faces=faces,
-        face_colors=face_colors, regions=regions, collision=pieces,
-        designated_fingers=_fingers(fingers) if fingers else cat.designated_fingers,
+        name=name, category=category, vertices=verts, faces=faces,
+        face_colors=face_colors, regions=regions, collision=pieces, designated_fingers=designated,
         metadata={"generator": "import", "source": os.path.basename(path), "units": unit, "units_reason": reason,
                   "user_scale": scale, "scale": factor, "size_check": size_info, "components": components,
                   "origin_offset": offset.tolist(), "repairs": repairs, "warnings": warnings, "collision": collision,
