@@ -71,8 +71,8 @@ class AdaptConfig:
     init_lift: float = setting(0.005, min=0, cli=False, help="metres: the start is lifted this far off the surface")
     joint_jitter: float = setting(0.1, min=0, cli=False, help="radians: noise on the pre-shape's joints")
     init_candidates: int = setting(16, min=1, cli=False, help="starts tried per grasp; the one of lowest energy is optimised")
-    # Measured (benchmarks/NOTES_adapt.md, "Power starts"): with designated_weight 4, Inspire 30 -> 39 and Shadow
-    # 18 -> 25 of 72 on the default objects; see there for the held-out objects
+    # Measured (benchmarks/NOTES_adapt.md, "Power starts"): with designated_weight 4, Inspire 30 -> 40 and Shadow
+    # 18 -> 34 of 72 on the default objects, 19 -> 30 and 10 -> 28 on held-out ones
     init_palm: float = setting(0.5, min=0, max=1, cli=False,
                                help="fraction of the starts tried per grasp that also put the palm on the object (a power "
                                     "grasp): where the ray from the centre of the other fingers' targets along minus their "
@@ -231,7 +231,7 @@ class Adapter:
         to target points and normal offsets when two or more fingers have targets; for one finger
         the pad is aligned and the roll about the normal is random; without targets the palm faces
         the object from a random direction. With two or more targets, the last ``init_palm`` of the
-        starts are power grasps: the fit also puts the palm's centre, facing the surface, where the
+        starts are power grasps where such a place exists: the fit also puts the palm's centre, facing the surface, where the
         object is left by the ray from the centre of the targets of the fingers other than the thumb
         along minus their mean normal (the far side of a handle whose front the fingers hold), with a
         more closed pre-shape (``init_palm_close``). The start of lowest energy (penetration
@@ -268,7 +268,7 @@ class Adapter:
         t = np.zeros((n, M, 3))
         lift = np.zeros((n, M, 3))
         # power-grasp starts: the last mp of each grasp's starts, their pre-shapes, the palm's centre and normal
-        mp = int(round(cfg.init_palm * M))
+        mp = int(np.floor(cfg.init_palm * M + 0.5))
         pfracs = np.linspace(cfg.init_palm_close[0], cfg.init_palm_close[1], len(fracs))
         qpalm = np.clip(h.open_pose + pfracs[:, None] * h.close_direction * (h.upper - h.lower), h.lower, h.upper)
         ppads, ppad_n = h.points_numpy(np.zeros((len(fracs), 3)), eye, qpalm, "fingertip")
@@ -764,7 +764,8 @@ def adapt_job(cfg: AdaptConfig, hand: str | None, hand_file: str | None, objects
                             outputs=tuple(args["outputs"] if out_of is not None else [args["output"]]),
                             size=len(group) * cfg.num, gpu=1.0))
     return StageJob(name="adapt", settings={"adapt": to_dict(cfg)}, shards=tuple(shards), fn=adapt_shard, unit="grasps",
-                    defaults={"adapt": to_dict(AdaptConfig())})
+                    # a run made before a setting existed did the work as this value does (the power starts: none)
+                    defaults={"adapt": {**to_dict(AdaptConfig()), "init_palm": 0.0}})
 
 
 def adapt_files(hand_name: str, object_paths: list[str], contact_paths: list[str], num: int | None, out: str,

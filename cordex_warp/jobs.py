@@ -607,6 +607,9 @@ def run_stage(ledger: Ledger, job: StageJob, executor=None, device=None, progres
             continue
         redone += r is not None
         pending.append(s)
+    # the inputs as they are when the shards start (a file changed while a shard runs is not paired with its outputs)
+    in_sha = {s.key: {rel: HASHES.sha(os.path.join(ledger.root, rel)) for rel in s.inputs} for s in pending}
+    _check_upstream(ledger, job.name, in_sha, hint_for)  # before the record changes: a refusal leaves it as it was
     stage_rec = ledger.data["stages"].setdefault(job.name, {})
     if pending or stage_rec.get("status") != Status.DONE.value:
         stage_rec.update(status=Status.RUNNING.value, settings=job.settings, settings_hash=settings_hash(job.settings),
@@ -619,9 +622,6 @@ def run_stage(ledger: Ledger, job: StageJob, executor=None, device=None, progres
         return StageResult(job.name, {s.key: summaries.get(s.key, {}) for s in job.shards}, 0, len(job.shards), 0, 0.0, 0, [])
     for folder in sorted({os.path.dirname(os.path.join(ledger.root, o)) for s in pending for o in s.outputs}):
         clean_temp_files(folder)
-    # the inputs as they are when the shards start (a file changed while a shard runs is not paired with its outputs)
-    in_sha = {s.key: {rel: HASHES.sha(os.path.join(ledger.root, rel)) for rel in s.inputs} for s in pending}
-    _check_upstream(ledger, job.name, in_sha, hint_for)
     bar = (progress if progress and pending else lambda *a, **k: NoProgress())(
         job.name, int(sum(s.size for s in job.shards)), job.unit, int(sum(s.size for s in job.shards if s.key in summaries)))
     t_run, items = 0.0, 0
@@ -647,6 +647,9 @@ def run_stage(ledger: Ledger, job: StageJob, executor=None, device=None, progres
             items += s.size
             bar.update(s.size)
             raise_if_interrupted()  # a Ctrl-C that native code swallowed during the shard: its work is kept
+    except KeyboardInterrupt:
+        _INTERRUPTED[0] = False  # handled by whoever catches it: a later job of the process runs
+        raise
     finally:
         bar.close()
     stage_rec["shards"] = ledger.shard_records(job.name)
@@ -667,18 +670,15 @@ def run_stage(ledger: Ledger, job: StageJob, executor=None, device=None, progres
 def _check_upstream(ledger: Ledger, name: str, in_sha: dict, hint_for):
     """Refuse inputs that another stage of this root wrote and that have changed since (an edit behind the
     run's back that kept the file's size and time passes that stage's own check, not this full hash)."""
-    wanted = {rel for shas in in_sha.values() for rel in shas}
-    if not wanted:
+    now = {rel: sha for shas in in_sha.values() for rel, sha in shas.items()}
+    if not now:
         return
     for stage in ledger.data["stages"]:
         if stage == name:
             continue
         for rec in ledger.shard_records(stage).values():
             for rel, out in ((rec or {}).get("outputs") or {}).items():
-                if rel not in wanted:
-                    continue
-                now = next(shas[rel] for shas in in_sha.values() if rel in shas)
-                if now is not None and now != out.get("sha256"):
+                if now.get(rel) is not None and now[rel] != (out or {}).get("sha256"):
                     raise CordexError(os.path.join(ledger.root, rel), f"changed since stage '{stage}' wrote it (its SHA-256 "
                                                                        f"differs); restore it, or {hint_for('{stage}', stage)}")
 
@@ -718,7 +718,8 @@ def catch_interrupts():
     """Remember a Ctrl-C as well as raising it: a KeyboardInterrupt raised inside a native library's callback into
     Python (rtree's, through ctypes) is printed and dropped there, and the job would run on; :func:`run_stage` then
     stops after the shard it is in. Left alone where SIGINT is ignored (a background job of a shell)."""
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+    _INTERRUPTED[0] = False
+    if signal.getsignal(signal.SIGINT) in (signal.default_int_handler, _on_sigint):
         signal.signal(signal.SIGINT, _on_sigint)
 
 

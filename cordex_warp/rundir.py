@@ -24,6 +24,8 @@ hashes; :mod:`cordex_warp.pipeline` runs the stages over it through :mod:`cordex
 from __future__ import annotations
 
 import hashlib
+import json
+import math
 import os
 from dataclasses import dataclass
 from typing import ClassVar
@@ -31,7 +33,7 @@ from typing import ClassVar
 from . import __version__
 from .config import Choice, setting, validate
 from .errors import CordexError
-from .jobs import HASHES, Ledger, stage_progress
+from .jobs import HASHES, Ledger, Status, stage_progress
 
 FORMAT, VERSION = "cordex-run", 1
 MANIFEST = "run.json"
@@ -76,12 +78,68 @@ def assign_split(objects: list[tuple[str, str]], cfg: SplitConfig) -> dict[str, 
     return out
 
 
+_COUNTS = ("shards_total", "shards_done", "items_total")
+_TEXTS = ("settings_hash", "cordex_version", "unit", "started", "finished")
+
+
+def _count(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _seconds(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+
+
+def check_stage_records(path: str, data: dict):
+    """Refuse a manifest whose stage records hold fields of the wrong kind (a status that is none of
+    :class:`~cordex_warp.jobs.Status`, a count or time that is not a number >= 0, shards that are not
+    a mapping of shard records...), naming the field; the stage code trusts them."""
+    def bad(field: str, value, what: str):
+        shown = json.dumps(value)
+        shown = shown if len(shown) <= 40 else shown[:37] + "..."
+        raise CordexError(path, f"{field} is {shown}, not {what}; restore the run directory manifest from a copy, "
+                                f"or start again in another folder")
+
+    for name, rec in data.get("stages", {}).items():
+        at = f"stages.{name}"
+        if "status" in rec and rec["status"] not in {s.value for s in Status}:
+            bad(f"{at}.status", rec["status"], "one of " + ", ".join(s.value for s in Status))
+        for k in _COUNTS:
+            if rec.get(k) is not None and not _count(rec[k]):
+                bad(f"{at}.{k}", rec[k], "a whole number >= 0")
+        if "seconds" in rec and not _seconds(rec["seconds"]):
+            bad(f"{at}.seconds", rec["seconds"], "a number >= 0")
+        for k in _TEXTS:
+            if rec.get(k) is not None and not isinstance(rec[k], str):
+                bad(f"{at}.{k}", rec[k], "a string")
+        if rec.get("settings") is not None and not isinstance(rec["settings"], dict):
+            bad(f"{at}.settings", rec["settings"], "a mapping of settings")
+        shards = rec.get("shards")
+        if shards is None:
+            continue
+        if not isinstance(shards, dict):
+            bad(f"{at}.shards", shards, "a mapping of shard records")
+        for key, srec in shards.items():
+            sat = f"{at}.shards.{key}"
+            if not isinstance(srec, dict):
+                bad(sat, srec, "a shard record (a mapping)")
+            if "seconds" in srec and not _seconds(srec["seconds"]):
+                bad(f"{sat}.seconds", srec["seconds"], "a number >= 0")
+            for k in ("inputs", "outputs"):
+                if srec.get(k) is not None and not isinstance(srec[k], dict):
+                    bad(f"{sat}.{k}", srec[k], "a mapping of files")
+            for rel, out in (srec.get("outputs") or {}).items():
+                if not isinstance(out, dict):
+                    bad(f"{sat}.outputs.{rel}", out, "a file record (a mapping)")
+
+
 class RunDir:
     """A run directory (see the module docstring)."""
 
     def __init__(self, ledger: Ledger):
         self.ledger = ledger
         self.root = ledger.root
+        check_stage_records(ledger.manifest_path, ledger.data)
         self._defaults()
 
     def _defaults(self):
@@ -117,6 +175,7 @@ class RunDir:
 
         def reload():
             self.ledger.reload()
+            check_stage_records(self.ledger.manifest_path, self.ledger.data)
             self._defaults()
 
         return RootLock(os.path.join(self.root, ".lock"), self.root, on_acquire=reload)

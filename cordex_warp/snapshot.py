@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 from dataclasses import dataclass
 from typing import ClassVar, Sequence
 
@@ -72,6 +73,8 @@ class SnapshotConfig:
     pick: Pick = setting(Pick.FIRST, choices=Pick, help="which grasps a contact sheet shows when no indices are given")
     columns: int = setting(0, min=0, max=64, help="pictures per row of a contact sheet (0: as many grasps' views as make it about square)")
     batch_pixels: int = setting(2_000_000, min=1, cli=False, help="pixels rendered per ray-caster call (about 48 bytes of buffers each)")
+    clamp: bool = setting(False, help="clamp joint values outside the hand's limits (with a warning) instead of refusing, "
+                                      "as verify, view and export-usd --clamp do")
 
     def __post_init__(self):
         validate(self)
@@ -123,8 +126,14 @@ def _paths(x, what: str) -> list:
     return out
 
 
-def _load(grasps_paths: list, results_paths: list) -> list:
-    """Per grasp set: (path, GraspSet, hand, verdict per grasp, worst displacement per grasp)."""
+def _warn_stderr(message: str):
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def _load(grasps_paths: list, results_paths: list, clamp: bool = False, warn=_warn_stderr) -> list:
+    """Per grasp set: (path, GraspSet, hand, verdict per grasp, worst displacement per grasp). Joint
+    values outside the hand's limits are refused, or with ``clamp`` clamped to them (``warn`` told),
+    as verify, view and export-usd do."""
     from .grasps import GraspSet
     from .verify import VerifyResults, _resolve_hand
 
@@ -136,6 +145,9 @@ def _load(grasps_paths: list, results_paths: list) -> list:
             raise CordexError(gp, "no such grasp set file")
         gs = GraspSet.load(gp)
         hand = _resolve_hand(gs.meta, None, gp)[0]
+        if gs.arrays["q"].shape[1] != hand.dof:
+            raise CordexError(gp, f"grasps have {gs.arrays['q'].shape[1]} joints, hand '{hand.name}' has {hand.dof}")
+        gs = gs.within_limits(hand, gp, clamp, warn)
         n = len(gs)
         verdict = np.array(["unverified"] * n, dtype=object)
         worst = np.full(n, np.inf)
@@ -239,14 +251,15 @@ def _directions(cfg: SnapshotConfig, hand_dir: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------ render
 def snapshot(grasps_path, results_path=None, indices=None, config: SnapshotConfig | None = None, device=None,
-             limit: int | None = None) -> Snapshot:
+             limit: int | None = None, warn=_warn_stderr) -> Snapshot:
     """Pictures of grasps with everything known about them (:class:`Snapshot`).
 
     ``grasps_path`` is a grasp set file or a list of them (one hand or several), ``results_path``
     its verification results (a list, one per grasp set, in order) or None; ``indices`` index the
     grasps of all sets in order (default: all, or the first / best ``limit`` as ``config.pick``
     says). Errors name the input: a missing file, results of another grasp set, an index out of
-    range, a missing or changed object file."""
+    range, a missing or changed object file, joint values outside the hand's limits (unless
+    ``config.clamp``: then they are clamped, and ``warn`` is told)."""
     import warp as wp
 
     from .render import Renderer, ViewBatch, intrinsics_from_fov
@@ -258,7 +271,7 @@ def snapshot(grasps_path, results_path=None, indices=None, config: SnapshotConfi
     gpaths = _paths(grasps_path, "grasp sets")
     if not gpaths:
         raise CordexError("grasp sets", "no files given")
-    sets = _load(gpaths, _paths(results_path, "--results"))
+    sets = _load(gpaths, _paths(results_path, "--results"), cfg.clamp, warn)
     items = _select(sets, indices, limit, cfg.pick)
     device = init_warp(device)
 
@@ -407,7 +420,7 @@ def write_png(path: str, image: np.ndarray):
 
 
 def write_contact_sheet(grasps_path, out_png: str, results_path=None, indices=None, max_grasps: int | None = None,
-                        config: SnapshotConfig | None = None, device=None, **settings) -> dict:
+                        config: SnapshotConfig | None = None, device=None, warn=_warn_stderr, **settings) -> dict:
     """Render grasps (``indices``, or the first / best ``max_grasps`` as ``config.pick`` says) and
     write their pictures as one labelled contact sheet PNG ``out_png`` (atomically). ``settings``
     are :class:`SnapshotConfig` fields (views=3, pick="best", ...). Returns a summary: the file,
@@ -424,7 +437,7 @@ def write_contact_sheet(grasps_path, out_png: str, results_path=None, indices=No
         from .config import check_field
 
         cfg = dataclasses.replace(cfg, max_grasps=check_field(SnapshotConfig, "max_grasps", max_grasps, "--max-grasps"))
-    snap = snapshot(gpaths, rpaths or None, indices, cfg, device, limit=cfg.max_grasps)
+    snap = snapshot(gpaths, rpaths or None, indices, cfg, device, limit=cfg.max_grasps, warn=warn)
     n = len(snap.images) // cfg.views
     # default: whole grasps to a row, as many as make the sheet about 16:9
     cols = cfg.columns or cfg.views * max(1, int(round(np.sqrt(16 / 9 * n * cfg.height / (cfg.width * cfg.views)))))

@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from ..errors import CordexError
-from ..hands.model import SEGMENTS, Geom, HandModel, Joint, Link, PointSet
+from ..hands.model import FINGERS, SEGMENTS, Geom, HandModel, Joint, Link, PointSet
 from ..transforms import Pose, rotation_between
 from .usd_io import SCHEMA_VERSION, _pxr, author_inertia, default_prim, get_array, get_attr, new_stage, open_stage, save_stage, set_attr
 from .usd_io import prim_name as _prim_name
@@ -166,6 +166,18 @@ def _pose_of(pos, rot) -> Pose:
     return Pose(np.array(pos, dtype=np.float64), [rot.GetReal(), *rot.GetImaginary()])
 
 
+def _annotation_column(root, kind: str, attr: str, n: int, where: str, dtype=np.float64, width=None) -> np.ndarray:
+    """``cordex:<kind>:<attr>``: one value (``width`` values) per point of the set, refused otherwise."""
+    a = get_array(root, f"cordex:{kind}:{attr}", dtype, where=where)
+    want = (n,) if width is None else (n, width)
+    if a.size == 0 and n == 0:
+        return a.reshape(want)
+    if a.shape != want:
+        raise CordexError(where, f"annotation 'cordex:{kind}:{attr}' has {len(a)} values, but 'cordex:{kind}:link' "
+                                 f"has {n}: each point needs one of each")
+    return a
+
+
 def read_hand_usd(path: str) -> HandModel:
     _, _, Usd, UsdGeom, UsdPhysics, _ = _pxr()
     stage = open_stage(path)
@@ -271,6 +283,12 @@ def read_hand_usd(path: str) -> HandModel:
                 size = float(UsdGeom.Cube(g).GetSizeAttr().Get())
                 geoms.append(Geom(li, "box", pose, tuple((scale * size / 2).tolist())))
     link_idx = {l.name: i for i, l in enumerate(links)}
+    fingers = tuple(get_attr(root, "cordex:fingers") or [])
+    unknown = [f for f in fingers if f not in FINGERS]
+    if unknown:
+        raise CordexError(where, f"annotation 'cordex:fingers' names unknown fingers {unknown[:3]}; use {', '.join(FINGERS)}")
+    if len(set(fingers)) != len(fingers):
+        raise CordexError(where, "annotation 'cordex:fingers' names a finger twice")
     sets = {}
     for kind, field in _KINDS.items():
         names = get_attr(root, f"cordex:{kind}:link")
@@ -280,18 +298,22 @@ def read_hand_usd(path: str) -> HandModel:
         if missing:
             raise CordexError(where, f"annotation 'cordex:{kind}' names unknown links {missing[:3]}")
         n = len(names)
-        sets[field] = PointSet(
-            np.array([link_idx[x] for x in names], np.int32),
-            get_array(root, f"cordex:{kind}:position", where=where).reshape(n, 3),
-            get_array(root, f"cordex:{kind}:normal", where=where).reshape(n, 3),
-            get_array(root, f"cordex:{kind}:finger", np.int32, where=where).reshape(n),
-            get_array(root, f"cordex:{kind}:segment", np.int32, where=where).reshape(n),
-            get_array(root, f"cordex:{kind}:radius", where=where).reshape(n),
-        )
+        finger = _annotation_column(root, kind, "finger", n, where, np.int32)
+        segment = _annotation_column(root, kind, "segment", n, where, np.int32)
+        if n and (finger.min() < -1 or finger.max() >= len(fingers)):
+            raise CordexError(where, f"annotation 'cordex:{kind}:finger' holds {int(finger.min() if finger.min() < -1 else finger.max())}, "
+                                     f"not a finger index (0 to {len(fingers) - 1}, -1 for none)")
+        if n and (segment.min() < -1 or segment.max() >= len(SEGMENTS)):
+            raise CordexError(where, f"annotation 'cordex:{kind}:segment' holds {int(segment.min() if segment.min() < -1 else segment.max())}, "
+                                     f"not a segment index (0 to {len(SEGMENTS) - 1}, -1 for none)")
+        sets[field] = PointSet(np.array([link_idx[x] for x in names], np.int32),
+                               _annotation_column(root, kind, "position", n, where, width=3),
+                               _annotation_column(root, kind, "normal", n, where, width=3), finger, segment,
+                               _annotation_column(root, kind, "radius", n, where))
     return HandModel(
         name=str(get_attr(root, "cordex:name", root.GetName())),
         links=links, joints=joints, actuated=list(get_attr(root, "cordex:actuated") or []), geoms=geoms,
-        fingers=tuple(get_attr(root, "cordex:fingers") or []), open_pose=get_array(root, "cordex:openPose", where=where),
+        fingers=fingers, open_pose=get_array(root, "cordex:openPose", where=where),
         close_direction=get_array(root, "cordex:closeDirection", where=where),
         description=str(get_attr(root, "cordex:description", "")), source=str(path), **sets,
     )

@@ -118,6 +118,14 @@ def read_object_usd(path: str, validate: bool = True) -> ObjectAsset:
     part = UsdGeom.PrimvarsAPI(vis_prim).GetPrimvar("cordex:partId")
     face_part = np.asarray(part.Get(), np.int64) if part and part.HasValue() else None
     part_names = list(get_attr(vis_prim, "cordex:partNames") or [])
+    if face_part is not None:
+        if len(face_part) != len(faces):
+            raise CordexError(f"{path}:{vis_prim.GetPath()}", f"primvars:cordex:partId has {len(face_part)} entries, but the mesh "
+                                                              f"has {len(faces)} faces (one part id per face)")
+        if part_names and len(face_part) and (face_part.min() < 0 or face_part.max() >= len(part_names)):
+            bad = int(face_part.min() if face_part.min() < 0 else face_part.max())
+            raise CordexError(f"{path}:{vis_prim.GetPath()}", f"primvars:cordex:partId holds {bad}, not an index into "
+                                                              f"cordex:partNames ({len(part_names)} names)")
     collision = []
     col = root.GetChild("collision")
     for p in (col.GetChildren() if col else []):

@@ -234,10 +234,28 @@ def inputs(tmp_path_factory) -> dict:
                              ("obj_evilname.usda", 'cordex:name = "drill_s0_0000"', 'cordex:name = "../../evil"'),
                              ("obj_dotname.usda", 'cordex:name = "drill_s0_0000"', 'cordex:name = ".hidden"'),
                              ("obj_idx_extra.usda", "int[] faceVertexIndices = [", "int[] faceVertexIndices = [0, "),
-                             ("obj_idx_extra3.usda", "int[] faceVertexIndices = [", "int[] faceVertexIndices = [0, 1, 2, ")]:
+                             ("obj_idx_extra3.usda", "int[] faceVertexIndices = [", "int[] faceVertexIndices = [0, 1, 2, "),
+                             ("obj_part_short.usda", "primvars:cordex:partId = [0, ", "primvars:cordex:partId = ["),
+                             ("obj_part_long.usda", "primvars:cordex:partId = [", "primvars:cordex:partId = [0, "),
+                             ("obj_part_range.usda", "primvars:cordex:partId = [0, ", "primvars:cordex:partId = [6, ")]:
         assert old_ in txt, old_
         with open(f(name), "w") as fh:
             fh.write(txt.replace(old_, new_, 1))
+
+    htxt = open(p["hand_usd"]).read()
+    i = htxt.index("cordex:contact:normal = [(")
+    first_normal = htxt[i: htxt.index("), ", i) + 3]  # the attribute up to its second point
+    for name, old_, new_ in [("h_pos_extra.usda", "cordex:contact:position = [(", "cordex:contact:position = [(0, 0, 0), ("),
+                             ("h_normal_short.usda", first_normal, "cordex:contact:normal = ["),
+                             ("h_radius_short.usda", "cordex:fingertip:radius = [0, 0, 0, 0, 0]", "cordex:fingertip:radius = [0]"),
+                             ("h_finger_extra.usda", "cordex:contact:finger = [", "cordex:contact:finger = [1, "),
+                             ("h_finger_index.usda", "cordex:contact:finger = [1,", "cordex:contact:finger = [9,"),
+                             ("h_segment_index.usda", "cordex:contact:segment = [0,", "cordex:contact:segment = [5,"),
+                             ("h_fingers_unknown.usda", 'cordex:fingers = ["thumb"', 'cordex:fingers = ["pinky"'),
+                             ("h_fingers_twice.usda", 'cordex:fingers = ["thumb", "index"', 'cordex:fingers = ["thumb", "thumb"')]:
+        assert old_ in htxt, old_
+        with open(f(name), "w") as fh:
+            fh.write(htxt.replace(old_, new_, 1))
 
     # bad contacts ------------------------------------------------------------------------------------
     cj = json.load(open(p["c"]))
@@ -368,6 +386,24 @@ def _stages_list(d):
     d["stages"] = []
 
 
+def _stage_field(stage, key, value):
+    """An edit_json function setting ``stages.<stage>.<key>`` of a manifest to ``value``."""
+
+    def fn(d):
+        d["stages"][stage][key] = value
+
+    return fn
+
+
+def _shard_field(stage, key, value):
+    """An edit_json function setting ``key`` of the first shard record of ``stages.<stage>`` to ``value``."""
+
+    def fn(d):
+        next(iter(d["stages"][stage]["shards"].values()))[key] = value
+
+    return fn
+
+
 def stale_parts(rel, fmt, stage, corrupt=False):
     """A ``<out>.parts/job.json`` left by an interrupted run of ``stage`` with other settings (or one that does not parse)."""
 
@@ -408,6 +444,7 @@ FUNC = "--functional"
 GOOD_REGION = "trigger=plane:0,0,1,0"
 
 DEMO_MAKE = ["demo", "make", "--category", "drill", "--frames", "2", "--size", "32", "--device", "cpu"]
+SNAPSHOT = ["snapshot", "--views", "1", "--width", "32", "--height", "32", "--device", "cpu"]
 TRANSFER = ["transfer", "--demo", "{demo}", "--object", "{obj}", "--device", "cpu", "--views", "8", "--size", "32"]
 
 CASES = [
@@ -462,6 +499,20 @@ CASES = [
     case("status-manifest-newer", ["status", "myrun"], "run.json", chain(copy("run"), edit_json("myrun/run.json", _v99))),
     case("status-manifest-stages", ["status", "myrun"], "run.json", chain(copy("run"), edit_json("myrun/run.json", _stages_list))),
     case("status-manifest-empty", ["status", "myrun"], "run.json", chain(copy("run"), edit("myrun/run.json", lambda t: ""))),
+    *[case(f"status-manifest-{id_}", ["status", "myrun"], needle, chain(copy("run"), edit_json("myrun/run.json", fn)))
+      for id_, needle, fn in [
+          ("seconds-text", "stages.objects.seconds", _stage_field("objects", "seconds", "slow")),
+          ("seconds-negative", "stages.objects.seconds", _stage_field("objects", "seconds", -1.0)),
+          ("shards-text", "stages.objects.shards", _stage_field("objects", "shards", "oops")),
+          ("shards-not-records", "stages.objects.shards.", _stage_field("objects", "shards", {"k": 3})),
+          ("shard-outputs-list", ".outputs", _shard_field("objects", "outputs", ["a"])),
+          ("shard-seconds-text", ".seconds", _shard_field("objects", "seconds", "slow")),
+          ("status-unknown", "stages.objects.status", _stage_field("objects", "status", "banana")),
+          ("shards-total-text", "stages.objects.shards_total", _stage_field("objects", "shards_total", "x")),
+          ("items-total-negative", "stages.objects.items_total", _stage_field("objects", "items_total", -5)),
+          ("items-total-float", "stages.objects.items_total", _stage_field("objects", "items_total", 1.5)),
+          ("settings-hash-number", "stages.objects.settings_hash", _stage_field("objects", "settings_hash", 7)),
+          ("settings-list", "stages.objects.settings", _stage_field("objects", "settings", [1]))]],
     # --- hands ---------------------------------------------------------------------------------------
     case("hands-show-unknown", ["hands", "show", "robotiq"], "robotiq"),
     case("hands-show-unknown-json", ["hands", "show", "robotiq", "--json"], "robotiq"),
@@ -473,6 +524,15 @@ CASES = [
     case("hands-show-json-file", ["hands", "show", "{c}"], "{c}"),
     case("hands-show-object-usd", ["hands", "show", "{obj}"], "{obj}"),
     case("hands-show-truncated-usd", ["hands", "show", "{trunc_usda}"], "{trunc_usda}"),
+    *[case(f"hands-show-usd-{id_}", ["hands", "show", f"{{{name}}}"], f"{{{name}}}:/inspire: annotation 'cordex:{attr}'")
+      for id_, name, attr in [("position-extra", "h_pos_extra_usda", "contact:position"),
+                              ("normal-short", "h_normal_short_usda", "contact:normal"),
+                              ("radius-short", "h_radius_short_usda", "fingertip:radius"),
+                              ("finger-extra", "h_finger_extra_usda", "contact:finger"),
+                              ("finger-index", "h_finger_index_usda", "contact:finger"),
+                              ("segment-index", "h_segment_index_usda", "contact:segment"),
+                              ("fingers-unknown", "h_fingers_unknown_usda", "fingers"),
+                              ("fingers-twice", "h_fingers_twice_usda", "fingers")]],
     case("hands-export-unknown", ["hands", "export", "robotiq", "--format", "usd", "--out", "x.usda"], "robotiq"),
     case("hands-export-wrong-ext", ["hands", "export", "shadow", "--format", "usd", "--out", "x.txt"], "x.txt"),
     case("hands-export-ext-other-format", ["hands", "export", "shadow", "--format", "urdf", "--out", "x.usda"], "x.usda"),
@@ -523,6 +583,18 @@ CASES = [
     case("show-name-leading-dot", ["objects", "show", "{obj_dotname_usda}"], "{obj_dotname_usda}:/drill_s0_0000: object name '.hidden'"),
     case("show-face-indices-not-triangles", ["objects", "show", "{obj_idx_extra_usda}"], "{obj_idx_extra_usda}:/drill_s0_0000/visual"),
     case("show-face-indices-count-mismatch", ["objects", "show", "{obj_idx_extra3_usda}"], "{obj_idx_extra3_usda}:/drill_s0_0000/visual"),
+    case("show-part-ids-short", ["objects", "show", "{obj_part_short_usda}"],
+         "{obj_part_short_usda}:/drill_s0_0000/visual: primvars:cordex:partId has"),
+    case("show-part-ids-long", ["objects", "show", "{obj_part_long_usda}"],
+         "{obj_part_long_usda}:/drill_s0_0000/visual: primvars:cordex:partId has"),
+    case("show-part-id-out-of-range", ["objects", "show", "{obj_part_range_usda}"],
+         "{obj_part_range_usda}:/drill_s0_0000/visual: primvars:cordex:partId holds 6"),
+    case("contacts-object-part-ids-short", ["contacts", "from-regions", "{obj_part_short_usda}", "--out", "c.json"],
+         "{obj_part_short_usda}:/drill_s0_0000/visual"),
+    case("render-object-part-ids-short", ["render", "--object", "{obj_part_short_usda}", *RENDER[3:], "--out", "d"],
+         "{obj_part_short_usda}"),
+    case("export-object-part-ids-short", [*EXPORT[:-1], "{obj_part_short_usda}", "--grasps", "{g}", "--clamp", "--out", "s.usda"],
+         "{obj_part_short_usda}"),
     # --- objects import ---------------------------------------------------------------------------
     case("import-missing", ["objects", "import", "missing.obj", "--category", "drill", FUNC, GOOD_REGION, "--out", "o.usda"],
          "missing.obj"),
@@ -788,6 +860,13 @@ CASES = [
     case("export-all-out-is-file", [*EXPORT, "--grasps", "{g}", "--all", "--out", "f"], "f", touch("f")),
     case("export-out-is-the-object", ["export-usd", "--hand", "inspire", "--object", "objs/drill_s0_0000.usda", "--grasps", "g.npz",
                                       "--out", "objs/drill_s0_0000.usda"], "drill_s0_0000.usda", chain(copy("g"), copy("objs"))),
+    # --- snapshot -------------------------------------------------------------------------------------------
+    *[case(f"snapshot-grasps-{n}", [*SNAPSHOT, "{%s}" % key, "--out", "s.png"], "{%s}" % key)
+      for n, key in [("q-past-limits", "far_q_npz"), ("wrong-joint-count", "joints7_npz"),
+                     ("wrong-joint-count-for-hand", "joints7_meta_npz")]],
+    case("snapshot-q-past-limits-names-grasp", [*SNAPSHOT, "{far_q_npz}", "--out", "s.png"], "{far_q_npz} grasp 0: joint values"),
+    case("snapshot-q-past-limits-says-clamp", [*SNAPSHOT, "{far_q_npz}", "--out", "s.png"], "--clamp"),
+    case("snapshot-q-past-limits-set-no-clamp", [*SNAPSHOT, "{far_q_npz}", "--no-clamp", "--out", "s.png"], "{far_q_npz} grasp 0"),
     # --- view -----------------------------------------------------------------------------------------------
     case("view-missing", ["view", "missing.usda", "--html", "p.html"], "missing.usda"),
     case("view-truncated-usd", ["view", "{trunc_usda}", "--html", "p.html"], "{trunc_usda}"),
@@ -855,6 +934,12 @@ CASES = [
          chain(copy("run"), edit("myrun/run.json", lambda t: t[: len(t) // 3]))),
     case("run-stale-manifest-newer", ["run", "--out", "myrun", *CHEAP_RUN], "run.json",
          chain(copy("run"), edit_json("myrun/run.json", _v99))),
+    case("run-stale-manifest-shards-text", ["run", "--out", "myrun", *CHEAP_RUN], "stages.objects.shards",
+         chain(copy("run"), edit_json("myrun/run.json", _stage_field("objects", "shards", "oops")))),
+    case("run-stale-manifest-status-unknown", ["run", "--out", "myrun", *CHEAP_RUN], "stages.objects.status",
+         chain(copy("run"), edit_json("myrun/run.json", _stage_field("objects", "status", "banana")))),
+    case("run-stale-manifest-seconds-text", ["run", "--out", "myrun", *CHEAP_RUN], "stages.objects.seconds",
+         chain(copy("run"), edit_json("myrun/run.json", _stage_field("objects", "seconds", "slow")))),
     case("run-stale-object-changed", ["run", "--out", "myrun", *CHEAP_RUN], "drill_s0_0000.usda",
          chain(copy("run"), edit("myrun/objects/drill/drill_s0_0000.usda", lambda t: t + "\n# edited\n"))),
     case("run-stale-contacts-changed", ["run", "--out", "myrun", *CHEAP_RUN], "drill_s0_0000.json",

@@ -150,7 +150,10 @@ def test_bad_run_directories_are_refused_with_what_to_do(reference, tmp_path, de
     _refused(run, device, str(g), "changed since stage 'adapt' wrote it", "--from")
     # the same edit with the file's size and time kept: its own stage trusts those, the stage reading it hashes it
     os.utime(g, ns=(os.stat(g).st_atime_ns, _recorded_mtime(run, "adapt", "grasps/inspire/hammer_s0_0000.npz")))
+    man_before = json.load(open(run / "run.json"))
     _refused(run, device, str(g), "changed since stage 'adapt' wrote it", "--from adapt")
+    assert {k: v["status"] for k, v in json.load(open(run / "run.json"))["stages"].items()} == \
+        {k: v["status"] for k, v in man_before["stages"].items()}  # no stage marked running by the refusal
     open(g, "wb").write(data)
     # an object file changed after it was registered
     o = run / "objects" / "drill" / "drill_s0_0000.usda"
@@ -185,6 +188,15 @@ def test_a_run_made_before_a_setting_existed_resumes_at_its_default(reference, t
     assert all(v["ran"] == 0 for v in s["stages"].values())
     _refused(run, device, "verify.multiccd", "--restart", extra=("--set", "verify.multiccd=true"))
     _refused(run, device, "adapt.weights.sqz", "--restart", extra=("--set", "adapt.weights.sqz=5"))
+    # before the power starts existed the adaptation made none: such a run's grasps are not this default's
+    man = json.load(open(run / "run.json"))
+    rec = man["stages"]["adapt"]
+    del rec["settings"]["adapt"]["init_palm"]
+    rec["settings_hash"] = settings_hash(rec["settings"])
+    json.dump(man, open(run / "run.json", "w"))
+    _refused(run, device, "adapt.init_palm", "--from adapt")
+    s = json.loads(cordex("run", "--out", run, *ARGS, "--set", "adapt.init_palm=0", "--device", device, "--json").stdout)
+    assert all(v["ran"] == 0 for v in s["stages"].values())  # at the old value it is the same work
 
 
 def test_not_a_run_directory(tmp_path, device):
@@ -352,3 +364,9 @@ def test_a_ctrl_c_that_native_code_swallows_still_stops_the_job_after_its_shard(
         signal.signal(signal.SIGINT, old)
         jobs._INTERRUPTED[0] = False
     assert calls == ["s0"] and list(led.shard_records("t")) == ["s0"]
+    # once the interrupt has been raised and handled, the process's next job runs to its end
+    calls.clear()
+    with led.lock():
+        run_stage(led, StageJob(name="u", settings={}, fn=lambda ctx, shard, settings: open(ctx.path(shard.outputs[0]), "w").write("x") and {},
+                                shards=tuple(Shard(key=f"u{i}", args={"i": i}, outputs=(f"u{i}.txt",)) for i in range(2))))
+    assert sorted(led.shard_records("u")) == ["u0", "u1"]

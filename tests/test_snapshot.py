@@ -231,6 +231,24 @@ def test_write_contact_sheet_writes_a_png_atomically(scene, device, tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- bad input
+def test_joints_past_limits_refused_or_clamped(drill, hands, tmp_path, device):
+    """Joint values outside the hand's limits are refused as verify, view and export-usd refuse them;
+    with ``clamp`` the grasp is drawn at the limits (and a warning says so)."""
+    from cordex_warp.snapshot import snapshot
+
+    h, (asset, opath) = hands["inspire"], drill
+    rp, rq = np.array([[0.0, -0.09, -0.02]]), np.array([[0.7071068, 0.7071068, 0.0, 0.0]])
+    q = h.open_pose[None] + 100.0
+    far = _grasp_file(tmp_path / "far.npz", h, opath, asset.name, rp, rq, q)
+    at = _grasp_file(tmp_path / "at.npz", h, opath, asset.name, rp, rq, np.clip(q, h.lower, h.upper))
+    with pytest.raises(CordexError, match=r"far.npz grasp 0: joint values .* outside the limits .*--clamp"):
+        snapshot(far, config=_cfg(views=1), device=device)
+    said = []
+    clamped = snapshot(far, config=_cfg(views=1, clamp=True), device=device, warn=said.append)
+    assert len(said) == 1 and "clamped the joints of 1 grasp" in said[0]
+    np.testing.assert_array_equal(clamped.images[0], snapshot(at, config=_cfg(views=1), device=device).images[0])
+
+
 def test_bad_input_names_it(scene, drill, hands, tmp_path, device):
     from cordex_warp.snapshot import snapshot, write_contact_sheet
 
