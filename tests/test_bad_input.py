@@ -238,9 +238,7 @@ def inputs(tmp_path_factory) -> dict:
                              ("obj_part_short.usda", "primvars:cordex:partId = [0, ", "primvars:cordex:partId = ["),
                              ("obj_part_long.usda", "primvars:cordex:partId = [", "primvars:cordex:partId = [0, "),
                              ("obj_part_range.usda", "primvars:cordex:partId = [0, ", "primvars:cordex:partId = [6, ")]:
-        assert old_ in txt, old_
-        with open(f(name), "w") as fh:
-            fh.write(txt.replace(old_, new_, 1))
+        write_edit(f(name), txt, old_, new_)
 
     htxt = open(p["hand_usd"]).read()
     i = htxt.index("cordex:contact:normal = [(")
@@ -253,9 +251,7 @@ def inputs(tmp_path_factory) -> dict:
                              ("h_segment_index.usda", "cordex:contact:segment = [0,", "cordex:contact:segment = [5,"),
                              ("h_fingers_unknown.usda", 'cordex:fingers = ["thumb"', 'cordex:fingers = ["pinky"'),
                              ("h_fingers_twice.usda", 'cordex:fingers = ["thumb", "index"', 'cordex:fingers = ["thumb", "thumb"')]:
-        assert old_ in htxt, old_
-        with open(f(name), "w") as fh:
-            fh.write(htxt.replace(old_, new_, 1))
+        write_edit(f(name), htxt, old_, new_)
 
     # bad contacts ------------------------------------------------------------------------------------
     cj = json.load(open(p["c"]))
@@ -425,6 +421,13 @@ def remove(rel):
         os.remove(os.path.join(work, rel))
 
     return setup
+
+
+def write_edit(path: str, text: str, old: str, new: str):
+    """``text`` with its first ``old`` replaced by ``new``, written to ``path`` (a file broken in one place)."""
+    assert old in text, old
+    with open(path, "w") as fh:
+        fh.write(text.replace(old, new, 1))
 
 
 # ----------------------------------------------------------------------------------- the corpus
