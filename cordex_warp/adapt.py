@@ -244,10 +244,14 @@ class Adapter:
         n = per_object * len(self.assets)
         obj = np.repeat(np.arange(len(self.assets)), per_object)
         M = max(1, cfg.init_candidates)
-        fracs = np.linspace(cfg.init_close[0], cfg.init_close[1], 8)
-        qpre = np.clip(h.open_pose + fracs[:, None] * h.close_direction * (h.upper - h.lower), h.lower, h.upper)
-        eye = np.tile([1.0, 0, 0, 0], (len(fracs), 1))
-        pads, pad_n = h.points_numpy(np.zeros((len(fracs), 3)), eye, qpre, "fingertip")  # (S, F, 3)
+        eye = np.tile([1.0, 0, 0, 0], (8, 1))
+
+        def preshapes(close):  # 8 pre-shapes: the open pose closed by fractions in ``close``; their pads (S, F, 3)
+            fr = np.linspace(close[0], close[1], len(eye))
+            q = np.clip(h.open_pose + fr[:, None] * h.close_direction * (h.upper - h.lower), h.lower, h.upper)
+            return (q, *h.points_numpy(np.zeros((len(eye), 3)), eye, q, "fingertip"))
+
+        qpre, pads, pad_n = preshapes(cfg.init_close)
         palm = h.aux.pos[h.aux.link == 0]
         palm_c = palm.mean(0) if len(palm) else np.zeros(3)
         # candidate resolved by each finger: a random hand point of its links, a confidence-weighted object candidate
@@ -260,7 +264,7 @@ class Adapter:
             has = k_f > 0
             below = (cdf[obj, f] < u[:, f : f + 1]) & (np.arange(cdf.shape[2]) < k_f[:, None])
             obj_sel[has, f] = np.minimum(below.sum(1), k_f - 1)[has]
-        cand_k = rng.integers(len(fracs), size=(n, M))
+        cand_k = rng.integers(len(eye), size=(n, M))
         roll = rng.uniform(0, 2 * np.pi, (n, M))
         u_dir = rng.normal(size=(n, M, 3))
         u_dir /= np.linalg.norm(u_dir, axis=-1, keepdims=True)
@@ -269,15 +273,14 @@ class Adapter:
         lift = np.zeros((n, M, 3))
         # power-grasp starts: the last mp of each grasp's starts, their pre-shapes, the palm's centre and normal
         mp = int(np.floor(cfg.init_palm * M + 0.5))
-        pfracs = np.linspace(cfg.init_palm_close[0], cfg.init_palm_close[1], len(fracs))
-        qpalm = np.clip(h.open_pose + pfracs[:, None] * h.close_direction * (h.upper - h.lower), h.lower, h.upper)
-        ppads, ppad_n = h.points_numpy(np.zeros((len(fracs), 3)), eye, qpalm, "fingertip")
+        qpalm, ppads, ppad_n = preshapes(cfg.init_palm_close)
         aux_p, aux_n = h.points_numpy(np.zeros((1, 3)), eye[:1], h.open_pose[None], "aux")
         on_palm = h.aux.link == 0
         palm_n = aux_n[0][on_palm].sum(0)
         if np.linalg.norm(palm_n) < 1e-6:  # a hand without palm points (with normals): no power-grasp starts
             mp = 0
-        palm_p, palm_n = aux_p[0][on_palm].mean(0) if mp else np.zeros(3), palm_n / max(np.linalg.norm(palm_n), 1e-12)
+        else:
+            palm_p, palm_n = aux_p[0][on_palm].mean(0), palm_n / np.linalg.norm(palm_n)
         power = np.zeros((n, M), bool)
         others = np.array([f != "thumb" for f in h.fingers])
         for o in range(len(self.assets)):  # one placement rule per object (its fingers with targets)
