@@ -295,7 +295,7 @@ class Adapter:
                 Rg, tg = _kabsch(src, np.broadcast_to(dst, src.shape))
                 ln = np.broadcast_to(tn.mean(1)[:, None], (len(rows), M, 3))
                 nt = others[tf]
-                P, N = far_side(self.assets[o], tgt[:, nt].mean(1), tn[:, nt].mean(1)) if mp and nt.any() else (None, None)
+                P, N = far_side(self.objects, o, tgt[:, nt].mean(1), tn[:, nt].mean(1)) if mp and nt.any() else (None, None)
                 # not where a finger's target is (a pinch across the object: the thumb's own target is there)
                 clear = np.linalg.norm(tgt - P[:, None], axis=-1).min(1) > PALM_CLEARANCE if P is not None else []
                 g = np.nonzero(clear)[0]
@@ -613,23 +613,26 @@ def closing_levers(h, samples: int = 64, seed: int = 0, eps: float = 1e-4, safet
     return np.maximum(lever, 1e-3)
 
 
-def far_side(asset, origin: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per row, where the ray from ``origin`` (a point on the surface, 1 cm out along ``normal``) along minus
-    ``normal`` leaves the object after entering it: (N, 3) points and outward face normals, NaN where it does
-    not pass through (fewer than two hits)."""
-    import trimesh
+def far_side(objects, o: int, origin: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, where the ray from ``origin`` (a point on the surface of object ``o`` of the batch
+    ``objects``, 1 cm out along ``normal``) along minus ``normal`` leaves the object after entering it:
+    (N, 3) points and outward face normals, NaN where it does not pass through (fewer than two
+    crossings). One Warp ray query pair per row on the batch's device."""
+    from .kernels.raycast import exit_points
 
     d = -normal / np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
     start = origin - 0.01 * d
-    P, N = np.full_like(start, np.nan), np.full_like(start, np.nan)
-    mesh = trimesh.Trimesh(asset.vertices, asset.faces, process=False)
-    loc, ray, tri = mesh.ray.intersects_location(start, d, multiple_hits=True)
-    for r in range(len(start)):
-        hit = np.nonzero(ray == r)[0]
-        if len(hit) >= 2:
-            second = hit[np.argsort((loc[hit] - start[r]) @ d[r])[1]]
-            P[r], N[r] = loc[second], mesh.face_normals[tri[second]]
-    return P, N
+    n, dev = len(start), objects.device
+    if n == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    point, nrm = wp.zeros(n, dtype=wp.vec3, device=dev), wp.zeros(n, dtype=wp.vec3, device=dev)
+    found = wp.zeros(n, dtype=wp.int32, device=dev)
+    exit_points(objects.mesh_ids, wp.full(n, int(o), dtype=wp.int32, device=dev),
+                wp.array(start.astype(np.float32), dtype=wp.vec3, device=dev),
+                wp.array(d.astype(np.float32), dtype=wp.vec3, device=dev), point, nrm, found)
+    ok = found.numpy().astype(bool)[:, None]
+    return (np.where(ok, point.numpy().astype(np.float64), np.nan),
+            np.where(ok, nrm.numpy().astype(np.float64), np.nan))
 
 
 def _kabsch(src: np.ndarray, dst: np.ndarray):

@@ -293,3 +293,43 @@ def farthest_pixels(points, depth, pixel_mask, min_mask: int, start, count: int,
         wp.launch(_fps_update, dim=(V, H * W), inputs=[pts, last], outputs=[dist, best], device=dev)
         wp.launch(_fps_pick, dim=(V, H * W), inputs=[dist, best], outputs=[pick], device=dev)
         wp.launch(_fps_store, dim=V, inputs=[k], outputs=[pick, best, last, index], device=dev)
+
+
+# ----------------------------------------------------------------------------------- rays through an object
+EXIT_EPS = 1e-5  # m: how far past the entry point the second query starts (skips the entry triangle and its edge twins)
+
+
+@wp.kernel(enable_backward=False)
+def _exit_points(
+    # Model:
+    mesh_ids: wp.array(dtype=wp.uint64),
+    max_t: float,
+    # Data in:
+    ray_mesh: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3),
+    direction: wp.array(dtype=wp.vec3),
+    # Data out:
+    point: wp.array(dtype=wp.vec3),
+    normal: wp.array(dtype=wp.vec3),
+    found: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    m = mesh_ids[ray_mesh[i]]
+    d = wp.normalize(direction[i])
+    found[i] = 0
+    q = wp.mesh_query_ray(m, origin[i], d, max_t)
+    if q.result:
+        s = origin[i] + (q.t + EXIT_EPS) * d
+        q2 = wp.mesh_query_ray(m, s, d, max_t)
+        if q2.result:
+            point[i] = s + q2.t * d
+            normal[i] = wp.normalize(q2.normal)
+            found[i] = 1
+
+
+def exit_points(mesh_ids, ray_mesh, origin, direction, point, normal, found, max_t: float = 1.0e3):
+    """Per ray, the second surface crossing along ``direction`` from ``origin`` (where a ray that enters a
+    closed mesh leaves it): ``point``, the crossed face's unit normal (outward on a consistently wound mesh)
+    and ``found`` 1, or ``found`` 0 where the ray crosses the surface fewer than twice within ``max_t``."""
+    wp.launch(_exit_points, dim=len(origin), inputs=[mesh_ids, float(max_t), ray_mesh, origin, direction],
+              outputs=[point, normal, found], device=origin.device)

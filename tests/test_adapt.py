@@ -13,6 +13,7 @@ from cordex_warp.adapt import AdaptConfig, Adapter, adapt_files
 from cordex_warp.adapt_reference import TorchEnergy, TorchMesh
 from cordex_warp.contacts import ContactSet, from_regions
 from cordex_warp.errors import CordexError
+from cordex_warp.geometry import ObjectBatch
 from cordex_warp.grasps import load_grasps
 from cordex_warp.kernels.losses import TERMS, energy_and_gradient, energy_data, forget_anchors, grasp_energy
 from cordex_warp.kernels.proximity import primitive_core_point
@@ -289,15 +290,15 @@ def test_contact_prior_alone_reaches_the_targets(hands, name, device):
     assert np.median(target) < 0.004
 
 
-def test_far_side_is_where_the_ray_through_the_object_leaves_it():
+def test_far_side_is_where_the_ray_through_the_object_leaves_it(device):
     from cordex_warp.adapt import far_side
 
     box = box_asset()  # 5 x 5 x 12 cm about the origin
     origin = np.array([[-0.025, 0.0, 0.01], [0.01, 0.025, -0.03], [0.1, 0.1, 0.07]])
     normal = np.array([[-2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # the last passes beside the box
-    P, N = far_side(box, origin, normal)
-    assert np.allclose(P[:2], [[0.025, 0.0, 0.01], [0.01, -0.025, -0.03]], atol=1e-9)
-    assert np.allclose(N[:2], [[1.0, 0, 0], [0, -1.0, 0]]) and np.isnan(P[2]).all() and np.isnan(N[2]).all()
+    P, N = far_side(ObjectBatch.from_assets([box], device, 64), 0, origin, normal)
+    assert np.allclose(P[:2], [[0.025, 0.0, 0.01], [0.01, -0.025, -0.03]], atol=1e-6)
+    assert np.allclose(N[:2], [[1.0, 0, 0], [0, -1.0, 0]], atol=1e-6) and np.isnan(P[2]).all() and np.isnan(N[2]).all()
 
 
 @pytest.mark.parametrize("name", ["inspire", "shadow"])

@@ -38,6 +38,38 @@ def scan_usd(tmp_path_factory):
     return out, json.loads(r.stdout)
 
 
+def test_far_side_agrees_with_trimesh_on_the_real_scan(scan_usd, device):
+    """The Warp ray pair against trimesh's ray casting (all crossings, the second taken) on the YCB drill
+    scan, from surface points along minus their normals: the same exit points where both find one."""
+    import trimesh
+
+    from cordex_warp.adapt import far_side
+    from cordex_warp.geometry import ObjectBatch
+    from cordex_warp.scenes.object_usd import read_object_usd
+
+    drill_scan = read_object_usd(scan_usd[0])
+
+    mesh = trimesh.Trimesh(drill_scan.vertices, drill_scan.faces, process=False)
+    rng = np.random.default_rng(3)
+    origin, face = trimesh.sample.sample_surface(mesh, 300, seed=3)
+    normal = mesh.face_normals[face] + rng.normal(0, 0.2, (len(face), 3))
+    P, N = far_side(ObjectBatch.from_assets([drill_scan], device, 64), 0, origin, normal)
+    d = -normal / np.linalg.norm(normal, axis=1, keepdims=True)
+    start = origin - 0.01 * d
+    loc, ray, tri = mesh.ray.intersects_location(start, d, multiple_hits=True)
+    ref = np.full_like(P, np.nan)
+    for r in range(len(start)):
+        t = np.sort((loc[ray == r] - start[r]) @ d[r])
+        t = t[np.concatenate([[True], np.diff(t) > 1e-5])] if len(t) else t  # one crossing per edge or vertex hit
+        if len(t) >= 2:
+            ref[r] = start[r] + t[1] * d[r]
+    both = ~np.isnan(P[:, 0]) & ~np.isnan(ref[:, 0])
+    assert both.sum() > 200 and (np.isnan(P[:, 0]) == np.isnan(ref[:, 0])).mean() > 0.97
+    assert np.median(np.linalg.norm(P[both] - ref[both], axis=1)) < 1e-5
+    assert (np.linalg.norm(P[both] - ref[both], axis=1) < 1e-4).mean() > 0.97
+    assert np.allclose(np.linalg.norm(N[both], axis=1), 1.0, atol=1e-5)
+
+
 def test_the_scan_imports_in_metres_with_its_trigger_and_chuck(scan_usd):
     from cordex_warp.scenes.object_usd import read_object_usd
 
