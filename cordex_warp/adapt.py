@@ -721,9 +721,7 @@ def adapt_shard(ctx, shard, settings) -> dict:
         if asset.name != o["id"]:
             raise CordexError(obj_paths[len(sets)], f"holds object '{asset.name}', not '{o['id']}'")
         cs = ContactSet.load(cp)
-        cs.validate(cp, asset)
-        if cs.object_name and cs.object_name != asset.name:
-            raise CordexError(cp, f"contacts are for object '{cs.object_name}', not '{asset.name}'")
+        cs.check_object(asset.name, cp).validate(cp, asset)
         check_missing(cs, cp, cfg, asset)
         sets.append(cs)
     t0 = time.perf_counter()
@@ -815,9 +813,7 @@ def adapt_files(hand_name: str, object_paths: list[str], contact_paths: list[str
         raise CordexError("--object", f"object '{dup[0]}' is given twice")
     for a, cp in zip(assets, contact_paths):  # every input checked before any work (the shard checks them again)
         cs = ContactSet.load(cp)
-        cs.validate(cp, a)
-        if cs.object_name and cs.object_name != a.name:
-            raise CordexError(cp, f"contacts are for object '{cs.object_name}', not '{a.name}'")
+        cs.check_object(a.name, cp).validate(cp, a)
         bad = [f for f in cs.fingers if f not in hand.fingers]
         if bad:
             raise CordexError(cp, f"finger '{bad[0]}' is not a finger of hand '{hand.name}' ({', '.join(hand.fingers)})")

@@ -839,7 +839,7 @@ def export_usd_cmd(hand, object_usd, grasps, index, all_, contacts, clamp, no_ca
     arr["root_quat"] = arr["root_quat"] / np.linalg.norm(arr["root_quat"], axis=1, keepdims=True)
     markers = None
     if contacts:
-        cs = ContactSet.load(contacts)
+        cs = ContactSet.load(contacts).check_object(asset.name, contacts)
         markers = {f"candidates_{f}": (c["position"], (0.95, 0.6, 0.1)) for f, c in cs.fingers.items()}
     folder = out if all_ else os.path.dirname(os.path.abspath(out))
     hand_usd = hand

@@ -95,6 +95,15 @@ class ContactSet:
                                       f"from the surface of '{asset.name}' (limit {MAX_SURFACE_DISTANCE * 1000:.0f} mm)")
         return self
 
+    def check_object(self, names, where: str) -> "ContactSet":
+        """Refuse a contact set made for another object than ``names`` (one name or several: the objects
+        it is used with); a set that names no object is taken as it is."""
+        names = [names] if isinstance(names, str) else list(names)
+        if self.object_name and names and self.object_name not in names:
+            shown = "', '".join(names)
+            raise CordexError(where, f"contacts are for object '{self.object_name}', not '{shown}'")
+        return self
+
     def to_json(self, path: str) -> dict:
         d = {"format": FORMAT, "version": VERSION, "object_name": self.object_name, "frame": "object", "source": self.source,
              "fingers": {f: [{"position": np.asarray(c["position"])[i].tolist(), "normal": np.asarray(c["normal"])[i].tolist(),
@@ -112,6 +121,8 @@ class ContactSet:
     @staticmethod
     def load(path: str) -> "ContactSet":
         d = read_versioned_json(path, FORMAT, VERSION, "contacts file")
+        if d.get("frame", "object") != "object":
+            raise CordexError(path, f"frame '{d.get('frame')}' is not supported: candidates must be in the object's frame (\"frame\": \"object\")")
         fingers = {}
         for f, cands in (d.get("fingers") or {}).items():
             try:

@@ -505,6 +505,7 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
     from .scenes.object_usd import read_object_usd
 
     view = SceneView()
+    shown = []  # the names of the objects shown (contacts must be for one of them)
     ext = os.path.splitext(target)[1].lower()
     if not os.path.exists(target):
         raise CordexError(target, "no such file")
@@ -519,10 +520,14 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
         _, kind = _layer_kind(target)
         if kind == "grasp_scene":
             obj_path, hand_path, pose, q = _scene_refs(target)
-            view.add_object(read_object_usd(obj_path))
+            a = read_object_usd(obj_path)
+            view.add_object(a)
+            shown.append(a.name)
             view.add_grasps(load_hand(hand_path), pose[None, :3], pose[None, 3:], q[None])
         else:
-            view.add_object(read_object_usd(target))
+            a = read_object_usd(target)
+            view.add_object(a)
+            shown.append(a.name)
     if grasps is not None:
         from .grasps import GraspSet
 
@@ -560,6 +565,7 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
                 entry = gs.meta["objects"][o]
                 view.begin_group(entry["id"])
                 view.add_object(read_object_usd(entry["path"]), f"object_{o}")
+                shown.append(entry["id"])
                 labels = [f"grasp {i}" + ("" if ok is None else (": verified" if ok[i] else f": {fail[i] or 'failed'}")) for i in mine]
                 view.add_grasps(h, arr["root_pos"][mine], arr["root_quat"][mine], arr["q"][mine],
                                 None if ok is None else ok[mine], labels=labels)
@@ -569,7 +575,7 @@ def build_view(target: str, grasps: str | None = None, contacts: str | None = No
     if contacts is not None:
         from .contacts import ContactSet
 
-        view.add_contacts(ContactSet.load(contacts))
+        view.add_contacts(ContactSet.load(contacts).check_object(shown, contacts))
     if recording is not None:
         rec = _load_npz(recording, "recording")
         if "link_pose" not in rec:

@@ -280,6 +280,7 @@ def inputs(tmp_path_factory) -> dict:
     cjson("c_format.json", dict(cj, format="cordex-run"))
     cjson("c_v99.json", dict(cj, version=99))
     cjson("c_other.json", dict(cj, object_name="hammer_s0_0000"))
+    cjson("c_camera.json", dict(cj, frame="camera"))
     cjson("c_list.json", [1, 2, 3])
     with open(f("c_notjson.json"), "w") as fh:
         fh.write("{\"format\": \"cordex-contacts\", ")
@@ -690,7 +691,7 @@ CASES = [
                      ("negative-confidence", "c_conf_json"), ("position-of-2", "c_pos2_json"), ("no-fingers", "c_nofingers_json"),
                      ("wrong-format", "c_format_json"), ("newer-version", "c_v99_json"), ("other-object", "c_other_json"),
                      ("a-list", "c_list_json"), ("not-json", "c_notjson_json"), ("off-the-surface", "c_far_json"),
-                     ("is-npz", "g")]],
+                     ("camera-frame", "c_camera_json"), ("is-npz", "g")]],
     case("adapt-contacts-count-mismatch", ["adapt", "--hand", "inspire", "--object", "{obj}", "--object", "{obj2}",
                                            "--contacts", "{c}", *FAST_ADAPT, "--out", "g.npz"], "--contacts"),
     case("adapt-object-twice", ["adapt", "--hand", "inspire", *OBJ_ARGS, *OBJ_ARGS, *FAST_ADAPT, "--out", "g.npz"], "--object"),
@@ -855,6 +856,8 @@ CASES = [
     case("export-index-out-of-range", [*EXPORT, "--grasps", "{g}", "--index", "5", "--out", "s.usda"], "--index"),
     case("export-index-negative", [*EXPORT, "--grasps", "{g}", "--index", "-1", "--out", "s.usda"], "--index"),
     case("export-contacts-missing", [*EXPORT, "--grasps", "{g}", "--contacts", "missing.json", "--out", "s.usda"], "missing.json"),
+    case("export-contacts-of-other-object", [*EXPORT, "--grasps", "{g}", "--contacts", "{c_other_json}", "--out", "s.usda"],
+         "{c_other_json}"),
     case("export-contacts-bad", [*EXPORT, "--grasps", "{g}", "--contacts", "{c_finger_json}", "--out", "s.usda"],
          "{c_finger_json}"),
     case("export-out-wrong-ext", [*EXPORT, "--grasps", "{g}", "--out", "s.txt"], "s.txt"),
@@ -889,6 +892,9 @@ CASES = [
     case("view-results-is-grasps", ["view", "{g}", "--results", "{g_copy_npz}", "--html", "p.html"], "{g_copy_npz}"),
     case("view-results-missing", ["view", "{g}", "--results", "missing.npz", "--html", "p.html"], "missing.npz"),
     case("view-contacts-missing", ["view", "{obj}", "--contacts", "missing.json", "--html", "p.html"], "missing.json"),
+    case("view-contacts-of-other-object", ["view", "{obj}", "--contacts", "{c_other_json}", "--html", "p.html"], "{c_other_json}"),
+    case("view-grasps-contacts-of-other-object", ["view", "{g}", "--contacts", "{c_other_json}", "--html", "p.html"],
+         "{c_other_json}"),
     case("view-contacts-bad", ["view", "{obj}", "--contacts", "{c_normal_json}", "--html", "p.html"], "{c_normal_json}"),
     case("view-grasps-not-of-object", ["view", "{obj2}", "--grasps", "{g}", "--html", "p.html"], "{g}"),
     case("view-recording-bad", ["view", "{r_recordings_rec_bad_npz}", "--html", "p.html"], "{r_recordings_rec_bad_npz}"),
