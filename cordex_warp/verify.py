@@ -437,6 +437,29 @@ def overflow_names(bits: int) -> str:
     return "+".join(k.lower() for k, v in _overflow_flags().items() if bits & v) or f"bits_{bits}"
 
 
+def match_mujoco_warp_invweight0(mj_model) -> int:
+    """Give a MuJoCo C model the body weights MuJoCo Warp derives from the same model (in place); returns how
+    many bodies changed.
+
+    A contact's regularization (its ``efc_R``, hence how soft it is) comes from ``body_invweight0`` of the two
+    bodies. A hand link whose centre of mass lies on its joint axes at ``qpos0`` (the hand files put each link's
+    centre of mass at its joint origin: the Shadow's knuckles, proximal phalanges and thumb base, the Inspire's
+    proximal phalanges) has no translational weight there: MuJoCo C leaves it 0, so such a link's contacts are
+    regularized by the other body alone (against the fixed palm: ``mjMINVAL``, a hard constraint), while MuJoCo
+    Warp (``set_const``'s ``_finalize_body_invweight0``: "prevent degenerate constraints") takes the rotational
+    weight in its place, and the other way round. This applies MuJoCo Warp's rule, so that the MuJoCo C
+    reference simulates the batch's contacts (``benchmarks/NOTES_verify.md``)."""
+    import mujoco
+
+    w = mj_model.body_invweight0
+    t, r = w[:, 0].copy(), w[:, 1].copy()
+    no_t, no_r = t < mujoco.mjMINVAL, r < mujoco.mjMINVAL
+    w[no_t & ~no_r, 0] = r[no_t & ~no_r]
+    w[no_r & ~no_t, 1] = t[no_r & ~no_t]
+    w[0] = 0.0
+    return int(np.sum(no_t ^ no_r))
+
+
 class MixedVerifier:
     """A batched Newton verification model for one hand and a fixed number of grasps, each world
     holding its grasp's object.
@@ -529,6 +552,8 @@ class MixedVerifier:
             iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, tolerance=cfg.tolerance, impratio=cfg.impratio,
             nconmax=cfg.contacts_per_world,
             njmax=cfg.constraints_per_world or 4 * cfg.contacts_per_world, **({"enable_multiccd": True} if cfg.multiccd else {}))
+        if cpu:  # MuJoCo C: the contacts' regularization from the constants MuJoCo Warp uses
+            match_mujoco_warp_invweight0(self.solver.mj_model)
         opt = getattr(getattr(self.solver, "mjw_model", None), "opt", None)
         if opt is not None and hasattr(opt, "warn_overflow"):  # an unconverged line search is not an error here
             try:

@@ -210,3 +210,22 @@ def test_a_second_opinion_fails_the_grasps_mujoco_c_does_not_hold(tmp_path, hand
     c = crosscheck.crosscheck(out, gp, sample=3, substeps=2, device=device)
     first = next(r for r in c["per_grasp"] if r["grasp_index"] == 0)
     assert first["batched_success"] and not first["reference_success"] and c["success"]["batched_only"] == 1
+
+
+def test_the_reference_regularizes_contacts_with_the_batch_s_body_weights(tmp_path, hands, exported, device):
+    """MuJoCo C and MuJoCo Warp derive ``body_invweight0`` (which sets every contact's regularization) from the
+    same model, but a link whose centre of mass sits on its joint axes (the hands' proximal phalanges) gets no
+    translational weight in MuJoCo C, and MuJoCo Warp's in its place: the reference takes MuJoCo Warp's, so that
+    its contacts with those links are not hard constraints (benchmarks/NOTES_verify.md)."""
+    from cordex_warp.scenes.object_usd import write_object_usd
+    from cordex_warp.verify import Verifier, VerifyConfig
+
+    a = bar_asset()
+    obj = str(tmp_path / "bar.usda")
+    write_object_usd(a, obj)
+    for name in ("shadow", "inspire"):
+        h, hand_usd = hands[name], exported[(name, "usd")]
+        ref = Verifier(h, hand_usd, obj, a, 1, VerifyConfig(**SHORT, backend="mujoco_cpu"), device).solver.mj_model
+        own = Verifier(h, hand_usd, obj, a, 1, VerifyConfig(**SHORT, backend="mujoco_warp"), device).solver
+        assert np.allclose(ref.body_invweight0, own.mjw_model.body_invweight0.numpy()[0], rtol=1e-5, atol=1e-6), name
+        assert (ref.body_invweight0[ref.body_dofnum > 0] > 0).all(), name  # every body that moves has weight
