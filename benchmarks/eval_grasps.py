@@ -4,6 +4,7 @@
     python benchmarks/eval_grasps.py --hands inspire --categories drill,hammer --reference-substeps 8
     python benchmarks/eval_grasps.py --objects ycb_drill.usda --compare-default   # an imported object (a real scan)
     python benchmarks/eval_grasps.py --verify '{"second_opinion": true}'   # a success only where MuJoCo C holds it too
+    python benchmarks/eval_grasps.py --grasps 8 --seed 0,1,2            # three adaptation seeds: the spread of the counts
 
 A real scan, as a user brings it (the YCB power drill, regions from its README):
 
@@ -21,7 +22,12 @@ initial-penetration limits, and where the grasps were lost (designated fingers o
 grasp as given, then lost while the hand closed; objects moved over 1 cm by the closing); with
 ``--reference-substeps S`` also the stable flags of MuJoCo C (its own collision detection, one
 grasp at a time, S substeps per step: ``cordex_warp.crosscheck.simulate_reference``, what
-``cordex crosscheck`` runs on a results file) as an independent check. This is an evaluation, not a timed
+``cordex crosscheck`` runs on a results file) as an independent check. With several ``--seed`` values every row
+is run once per adaptation seed (the starts, candidate draws and Metropolis steps; the objects and contacts stay):
+at 8 grasps a category the totals of 72 move by up to 9 between seeds (``benchmarks/NOTES_adapt.md``), so a
+change is judged on several. The summary gives each hand's successes per seed, the pooled rate with its Wilson
+95 % interval, the weakest category, and whether issue 16's yield goal holds on these rows (>= 60 % of the
+grasps, every category >= 40 %, no opened or moved-away control succeeding). This is an evaluation, not a timed
 benchmark; it prints a table and writes JSON (``--out``).
 """
 
@@ -78,8 +84,9 @@ def rotated(a, seed: int):
     return b.validate()
 
 
-def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None = None) -> dict:
-    """One row: ``category``'s default generated object, or ``obj``: (object file, its asset), an import."""
+def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None = None, seed: int = 0) -> dict:
+    """One row: ``category``'s default generated object, or ``obj``: (object file, its asset), an import; adapted
+    with the adaptation seed ``seed``."""
     from cordex_warp.adapt import AdaptConfig, Adapter, grasp_checks
     from cordex_warp.hands import export_hand, load_hand
     from cordex_warp.objects import generate_object
@@ -102,7 +109,7 @@ def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None
             write_object_usd(a, obj_usd)
     n = args.grasps
     r = Adapter(h, [a], [contacts_for(a, args, folder)], args.device,
-                AdaptConfig(iterations=args.iterations, seed=args.seed, allow_missing=True, **_oversample(args),
+                AdaptConfig(iterations=args.iterations, seed=seed, allow_missing=True, **_oversample(args),
                             **({"weights": json.loads(args.weights)} if args.weights else {}))).run(n)
     cd = np.nanmax(r["contact_distance"], axis=1)
     ok = grasp_checks(r)  # every designated finger within 2 mm, < 1 mm interpenetration, joints in limits
@@ -116,7 +123,7 @@ def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None
     g, o, w = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
     pen = res["penetration"]
     fail = [str(x) for x in res["failure"][g]]
-    row = {"hand": hand_name, "category": category, "object": a.name, "grasps": n, "ok": float(ok.mean()),
+    row = {"hand": hand_name, "category": category, "object": a.name, "seed": seed, "grasps": n, "ok": float(ok.mean()),
            "contact_mm": float(np.nanmedian(cd) * 1000), "penetration_mm": float(np.median(r["penetration"]) * 1000),
            "stable": int(res["stable"][g].sum()), "functional": int(res["functional"][g].sum()),
            "avoid": int(res["avoid_contact"][g].sum()), "success": int(res["success"][g].sum()),
@@ -152,6 +159,28 @@ def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None
     return row
 
 
+def yield_summary(hand: str, rows: list[dict], seeds: list[int]) -> str:
+    """One hand's rows: successes per seed, the pooled rate (Wilson 95 % interval), the weakest category, and
+    whether issue 16's yield goal holds on them (>= 60 %, every category >= 40 %, no control succeeding)."""
+    from cordex_warp.training.evaluate import wilson
+
+    k, n = sum(r["success"] for r in rows), sum(r["grasps"] for r in rows)
+    per_seed = [sum(r["success"] for r in rows if r["seed"] == s) for s in seeds]
+    per_seed_n = [sum(r["grasps"] for r in rows if r["seed"] == s) for s in seeds]
+    cats = {}
+    for r in rows:
+        c = cats.setdefault(r["category"], [0, 0])
+        c[0], c[1] = c[0] + r["success"], c[1] + r["grasps"]
+    worst = min(cats, key=lambda c: cats[c][0] / max(cats[c][1], 1))
+    controls = sum(r["opened_success"] + r["away_success"] for r in rows)
+    lo, hi = wilson(k, n)
+    met = n > 0 and k / n >= 0.6 and all(c[0] / max(c[1], 1) >= 0.4 for c in cats.values()) and controls == 0
+    return (f"{hand}: successes per seed " + ", ".join(f"{s}: {x} / {m}" for s, x, m in zip(seeds, per_seed, per_seed_n))
+            + f"; pooled {k} / {n} = {k / max(n, 1):.0%} (95 % {lo:.0%}-{hi:.0%}); weakest category {worst} "
+            f"{cats[worst][0]} / {cats[worst][1]}; controls succeeding {controls}; yield goal (>= 60 %, every category "
+            f">= 40 %, no control) {'met' if met else 'not met'}")
+
+
 def main():
     from cordex_warp.objects.categories import CATEGORIES
     from cordex_warp.warp_setup import init_warp
@@ -162,7 +191,7 @@ def main():
     ap.add_argument("--grasps", type=int, default=24)
     ap.add_argument("--iterations", type=int, default=300)
     ap.add_argument("--oversample", type=int, default=None, help="default: AdaptConfig's")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", default="0", help="adaptation seed, or comma-separated seeds (each row once per seed)")
     ap.add_argument("--weights", default=None, help='JSON energy weights over the defaults, e.g. \'{"fc": 30}\'')
     ap.add_argument("--adapt", default=None, help='JSON AdaptConfig settings over the defaults, e.g. \'{"select_touch": 0.002}\'')
     ap.add_argument("--verify", default=None, help='JSON VerifyConfig settings over the defaults, e.g. \'{"open_clearance": 0.0005}\'')
@@ -183,6 +212,12 @@ def main():
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    try:
+        seeds = [int(x) for x in str(args.seed).split(",")]
+        if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+            raise ValueError
+    except ValueError:
+        ap.error(f"--seed {args.seed}: needs distinct integers >= 0, comma-separated")
     args.device = init_warp(args.device)
     jobs = [(cat, None, int(i)) for cat in args.categories.split(",") for i in args.object_index.split(",")]
     if args.objects:
@@ -196,9 +231,10 @@ def main():
     rows = []
     with tempfile.TemporaryDirectory() as folder:
         for hn in args.hands.split(","):
-            for cat, obj, index in jobs:
-                args.object_index = index
-                rows.append(evaluate(hn, cat, args, folder, obj))
+            for seed in seeds:
+                for cat, obj, index in jobs:
+                    args.object_index = index
+                    rows.append(evaluate(hn, cat, args, folder, obj, seed))
                 print(json.dumps({k: v for k, v in rows[-1].items() if k != "failure"}), flush=True)
     cols = ["ok", "functional_at_grasp", "lost_in_closing", "moved_in_closing", "stable", "ejected", "success", "opened_success",
             "away_success", "success_pen2", "opened_success_pen2"]
@@ -208,9 +244,10 @@ def main():
           f"oversample {args.oversample or 'default'}, contacts {args.contacts}")
     short = {"functional_at_grasp": "func_at_grasp", "lost_in_closing": "lost_closing", "moved_in_closing": "moved_closing",
              "second_opinion_rejected": "not_in_mujoco_c"}
-    print(f"{'hand':8s} {'object':22s} " + " ".join(f"{short.get(c, c):>14s}" for c in cols))
+    print(f"{'hand':8s} {'object':22s} {'seed':>4s} " + " ".join(f"{short.get(c, c):>14s}" for c in cols))
     for r in rows:
-        print(f"{r['hand']:8s} {r['object'][:22]:22s} " + " ".join(f"{r[c]:14.2f}" if isinstance(r[c], float) else f"{r[c]:14d}" for c in cols))
+        cells = (f"{r[c]:14.2f}" if isinstance(r[c], float) else f"{r[c]:14d}" for c in cols)
+        print(f"{r['hand']:8s} {r['object'][:22]:22s} {r['seed']:4d} " + " ".join(cells))
     for hn in args.hands.split(","):
         sel = [r for r in rows if r["hand"] == hn]
         print(f"{hn}: success {sum(r['success'] for r in sel)} / {sum(r['grasps'] for r in sel)}, opened controls judged "
@@ -219,6 +256,7 @@ def main():
                           for k in (1, 2, 3, 5)) + f", mean ok {np.mean([r['ok'] for r in sel]):.2f}; designated fingers on "
               f"their region at the grasp {sum(r['functional_at_grasp'] for r in sel)}, of which lost while closing "
               f"{sum(r['lost_in_closing'] for r in sel)}; object moved > 1 cm by the closing {sum(r['moved_in_closing'] for r in sel)}")
+        print(yield_summary(hn, sel, seeds))
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"commit": git_commit(), "date": time.strftime("%Y-%m-%d"), "args": vars(args) | {"device": str(args.device)},
