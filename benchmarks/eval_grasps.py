@@ -235,7 +235,7 @@ def main():
                 for cat, obj, index in jobs:
                     args.object_index = index
                     rows.append(evaluate(hn, cat, args, folder, obj, seed))
-                print(json.dumps({k: v for k, v in rows[-1].items() if k != "failure"}), flush=True)
+                    print(json.dumps({k: v for k, v in rows[-1].items() if k != "failure"}), flush=True)
     cols = ["ok", "functional_at_grasp", "lost_in_closing", "moved_in_closing", "stable", "ejected", "success", "opened_success",
             "away_success", "success_pen2", "opened_success_pen2"]
     cols += ["reference_stable", "both_stable", "agree"] if args.reference_substeps else []
