@@ -47,9 +47,14 @@ def _oversample(args) -> dict:
     return {**({} if args.oversample is None else {"oversample": args.oversample}), **json.loads(args.adapt or "{}")}
 
 
-def contacts_for(a, args, folder: str):
+def contacts_for(a, args, folder: str, cache: dict | None = None):
     """The object's contacts: from its labelled regions, or transferred from the category's built-in
-    demo with K candidates per finger (``transfer``: the transfer's K, ``transfer1``: K = 1)."""
+    demo with K candidates per finger (``transfer``: the transfer's K, ``transfer1``: K = 1). With ``cache``
+    (object name -> contacts) each object's contacts are made once per run, whatever the hand and seed."""
+    if cache is not None:
+        if a.name not in cache:
+            cache[a.name] = contacts_for(a, args, folder)
+        return cache[a.name]
     from cordex_warp.contacts import from_regions
 
     if args.contacts == "regions":
@@ -84,9 +89,10 @@ def rotated(a, seed: int):
     return b.validate()
 
 
-def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None = None, seed: int = 0) -> dict:
+def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None = None, seed: int = 0,
+             contacts: dict | None = None) -> dict:
     """One row: ``category``'s default generated object, or ``obj``: (object file, its asset), an import; adapted
-    with the adaptation seed ``seed``."""
+    with the adaptation seed ``seed``; ``contacts``: a cache of the objects' contacts (:func:`contacts_for`)."""
     from cordex_warp.adapt import AdaptConfig, Adapter, grasp_checks
     from cordex_warp.hands import export_hand, load_hand
     from cordex_warp.objects import generate_object
@@ -108,7 +114,7 @@ def evaluate(hand_name: str, category: str, args, folder: str, obj: tuple | None
         if not os.path.exists(obj_usd):
             write_object_usd(a, obj_usd)
     n = args.grasps
-    r = Adapter(h, [a], [contacts_for(a, args, folder)], args.device,
+    r = Adapter(h, [a], [contacts_for(a, args, folder, contacts)], args.device,
                 AdaptConfig(iterations=args.iterations, seed=seed, allow_missing=True, **_oversample(args),
                             **({"weights": json.loads(args.weights)} if args.weights else {}))).run(n)
     cd = np.nanmax(r["contact_distance"], axis=1)
@@ -228,13 +234,13 @@ def main():
             a = read_object_usd(p)
             cat = a.category
             jobs += [(cat, (p, a), 0)] + ([(cat, None, 0)] if args.compare_default and (cat, None, 0) not in jobs else [])
-    rows = []
+    rows, contacts = [], {}  # contacts: made once per object, shared by the hands and seeds
     with tempfile.TemporaryDirectory() as folder:
         for hn in args.hands.split(","):
             for seed in seeds:
                 for cat, obj, index in jobs:
                     args.object_index = index
-                    rows.append(evaluate(hn, cat, args, folder, obj, seed))
+                    rows.append(evaluate(hn, cat, args, folder, obj, seed, contacts))
                     print(json.dumps({k: v for k, v in rows[-1].items() if k != "failure"}), flush=True)
     cols = ["ok", "functional_at_grasp", "lost_in_closing", "moved_in_closing", "stable", "ejected", "success", "opened_success",
             "away_success", "success_pen2", "opened_success_pen2"]
