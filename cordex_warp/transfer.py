@@ -85,10 +85,11 @@ class TransferConfig:
     clusters: int = setting(3, min=1, max=32, option="--k", help="candidates kept per fingertip (the largest clusters)")
     # The paper keeps the three largest clusters and discards the smaller ones as outliers. A two-point cluster
     # beside one of ten is such an outlier too (on the spray bottle: 43-48 mm off the trigger, with a mean
-    # confidence as high as the trigger's), but discarding those (0.25) moved the downstream yield within the noise
-    # (eval_grasps, default objects: Inspire 30 -> 33, Shadow 13 -> 11 of 72; held-out: 19 -> 16, 12 -> 12) and
-    # left eval_transfer's hit rates unchanged (benchmarks/NOTES_transfer.md): off by default
-    min_cluster_fraction: float = setting(0.0, min=0, max=1, cli=False,
+    # confidence as high as the trigger's, and the ones the adaptation picked: no grasp had its index on the
+    # trigger). Discarding clusters under a quarter of the largest, measured over three adaptation seeds
+    # (eval_grasps --grasps 8 --seed 0,1,2, default objects): Inspire 100 -> 107, Shadow 87 -> 98 of 216, the
+    # Shadow's spray bottle 1 -> 11 of 24 (benchmarks/NOTES_transfer.md, "Small clusters as outliers, at three seeds")
+    min_cluster_fraction: float = setting(0.25, min=0, max=1, cli=False,
                                           help="a cluster with fewer points than this fraction of the finger's largest is "
                                                "discarded as an outlier (0: keep the largest clusters whatever their size)")
     max_frames: int = setting(0, min=0, cli=False, help="use at most this many demo frames per contact (0: all visible)")

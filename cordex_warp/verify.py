@@ -36,7 +36,7 @@ designated finger (its distal and middle links) is within ``functional_epsilon``
 functional region after closing. Avoidance contact if any hand primitive comes within
 ``avoid_margin`` (1 mm) of an avoidance region after closing or after any push. Success =
 stable and functional and no avoidance contact and an initial penetration within
-``max_penetration`` (3 mm; ``None`` reports it without judging, as D(R,O)). Ejected if the object
+``max_penetration`` (2 mm; ``None`` reports it without judging, as D(R,O)). Ejected if the object
 ends a push farther from its closed pose than the pushes alone could carry a free object
 (:func:`push_reach`) times ``EJECTION_SAFETY`` (2), and at least ``max_displacement``
 (:func:`ejection_bound`; 0.5 m after the first push at the defaults): something other than the push
@@ -199,10 +199,11 @@ class VerifyConfig:
                                "in a push is not pushed again (its world takes the next grasp, or its object is put out of the "
                                "hand's reach): its later directions are not measured (displacement and rotation NaN, pushed "
                                "false); verdicts as without, but ejected and avoid_contact see only the pushes made")
-    # A hand that starts deeper than 3 mm (about 40 % of the thinnest fingertip's radius) passes through
-    # the object rather than touching it: such starts trap the object in the simulation (opened hands
-    # then "hold" it; benchmarks/NOTES_verify.md)
-    max_penetration: float | None = setting(0.003, help="initial-penetration threshold, m, both ways (none or a negative "
+    # A hand that starts deeper than 2 mm (about a quarter of the thinnest fingertip's radius) passes through
+    # the object rather than touching it: such starts trap the object in the simulation (opened hands then
+    # "hold" it: two opened Inspire hands at 2.5 and 2.6 mm on the spray bottle's trigger, where 3 mm had been
+    # the limit; of the adapted successes 2 in ~1300 started between 2 and 3 mm; benchmarks/NOTES_verify.md)
+    max_penetration: float | None = setting(0.002, help="initial-penetration threshold, m, both ways (none or a negative "
                                             "value: reported, not judged, as D(R,O))")
     functional_epsilon: float = setting(0.001, min=0, min_exclusive=True, option="--epsilon", help="functional tolerance, m")
     avoid_margin: float = setting(0.001, min=0, cli=False, help="m: a hand this close to an avoidance region touches it")

@@ -269,10 +269,11 @@ def test_cluster_points_largest_clusters_first_else_the_most_confident_single_po
     P3 = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.012]])
     groups, single = cluster_points(P3, np.array([0.5, 0.5]), cfg)
     assert not single and [sorted(g.tolist()) for g in groups] == [[0, 1]]
-    # with min_cluster_fraction 0.25 a cluster of 2 beside one of 12 is an outlier, one of 3 is kept; by default both are
+    # by default (min_cluster_fraction 0.25) a cluster of 2 beside one of 12 is an outlier, one of 3 is kept;
+    # with 0 both are (the three largest, whatever their size)
     far = rng.normal(scale=0.001, size=(12, 3))
     P4 = np.concatenate([far, far[:2] + [0.05, 0, 0], far[:3] + [0, 0.05, 0]])
-    groups, _ = cluster_points(P4, np.ones(len(P4)), TransferConfig(min_cluster_fraction=0.25))
-    assert [sorted(g.tolist()) for g in groups] == [list(range(12)), [14, 15, 16]]
     groups, _ = cluster_points(P4, np.ones(len(P4)), cfg)
+    assert [sorted(g.tolist()) for g in groups] == [list(range(12)), [14, 15, 16]]
+    groups, _ = cluster_points(P4, np.ones(len(P4)), TransferConfig(min_cluster_fraction=0.0))
     assert [sorted(g.tolist()) for g in groups] == [list(range(12)), [14, 15, 16], [12, 13]]

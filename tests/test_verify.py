@@ -357,7 +357,7 @@ def test_functional_and_avoidance_regions_are_judged(hands, exported, bar, devic
     # no functional region: NaN distances, and the check passes (as ``functional`` does)
     none = Verifier(h, exported[("inspire", "usd")], bar[1], bar_asset(None), 1, cfg, device).run(rp[:1], rq[:1], q[:1])
     assert np.isnan(none["grasp_finger_distance"]).all() and none["functional_at_grasp"][0] and none["functional"][0]
-    # the hand pushed 1 cm into the bar: judged by default (3 mm), reported only with max_penetration=None
+    # the hand pushed 1 cm into the bar: judged by default (2 mm), reported only with max_penetration=None
     deep = rp[:1] + np.array([[0.0, -0.01, 0.0]])
     strict = Verifier(h, exported[("inspire", "usd")], bar[1], cases["clean"], 1, cfg, device).run(deep, rq[:1], q[:1])
     assert strict["penetration"][0] > 0.005 and not strict["success"][0] and "penetration" in strict["failure"][0]
@@ -462,7 +462,7 @@ def test_verify_job_resumes_after_a_kill_with_nothing_lost(hands, bar, tmp_path,
     _, b = load_results(str(tmp_path / "full.npz"))
     assert_same_results(a, b, on_cpu)
     assert ma["protocol"]["close_steps"] == SHORT["close_steps"] and ma["directions"] == ["+x", "+y", "+z", "-x", "-y", "-z"]
-    assert ma["protocol"]["max_penetration"] == 0.003  # judged by default, written into the results
+    assert ma["protocol"]["max_penetration"] == 0.002  # judged by default, written into the results
     assert list(a["success"]) == [True, False, False] and a["failure"][1].startswith("unstable")
     # the per-grasp ejection flag is written, consistent with the displacements and the protocol's bound
     from cordex_warp.verify import ejection_bound, ejections
