@@ -277,3 +277,29 @@ def test_cluster_points_largest_clusters_first_else_the_most_confident_single_po
     assert [sorted(g.tolist()) for g in groups] == [list(range(12)), [14, 15, 16]]
     groups, _ = cluster_points(P4, np.ones(len(P4)), TransferConfig(min_cluster_fraction=0.0))
     assert [sorted(g.tolist()) for g in groups] == [list(range(12)), [14, 15, 16], [12, 13]]
+
+
+def test_spray_bottle_trigger_candidates_without_the_small_outlier_clusters(tmp_path, device):
+    """The built-in spray-bottle demo on its category's default object: by default every index and middle
+    candidate lies on the trigger; keeping the three largest clusters whatever their size (0) adds the
+    two-point clusters 4 cm off it, the targets the adaptation used to pick (benchmarks/NOTES_transfer.md)."""
+    import trimesh
+
+    from cordex_warp.demo import Demo, ingest, make_demo
+    from cordex_warp.objects import generate_object
+    from cordex_warp.transfer import TransferConfig, transfer_to_object
+
+    folder = str(tmp_path / "spray_bottle")
+    make_demo("spray_bottle", folder, device=device)
+    ing = ingest(folder)
+    obj = generate_object("spray_bottle", 0, 0)
+    trigger = trimesh.Trimesh(obj.vertices, obj.faces[obj.region_mask("functional")], process=False)
+
+    def off_trigger(cfg):
+        cs = transfer_to_object(Demo.load(folder), ing, obj, cfg, device).contacts
+        return {f: trimesh.proximity.closest_point(trigger, cs.fingers[f]["position"])[1] for f in ("index", "middle")}
+
+    d = off_trigger(TransferConfig())
+    assert all(v.max() < 0.005 for v in d.values()), d
+    d0 = off_trigger(TransferConfig(min_cluster_fraction=0.0))
+    assert d0["index"].min() < 0.005 and d0["index"].max() > 0.03, d0
