@@ -202,7 +202,7 @@ class VerifyConfig:
     # A hand that starts deeper than 2 mm (about a quarter of the thinnest fingertip's radius) passes through
     # the object rather than touching it: such starts trap the object in the simulation (opened hands then
     # "hold" it: two opened Inspire hands at 2.5 and 2.6 mm on the spray bottle's trigger, where 3 mm had been
-    # the limit; of the adapted successes 2 in ~1300 started between 2 and 3 mm; benchmarks/NOTES_verify.md)
+    # the limit; 5 of 1,440 adapted grasps had succeeded from between 2 and 3 mm; benchmarks/NOTES_verify.md)
     max_penetration: float | None = setting(0.002, help="initial-penetration threshold, m, both ways (none or a negative "
                                             "value: reported, not judged, as D(R,O))")
     functional_epsilon: float = setting(0.001, min=0, min_exclusive=True, option="--epsilon", help="functional tolerance, m")
